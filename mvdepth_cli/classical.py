@@ -41,8 +41,12 @@ def winner_take_all(cost: np.ndarray, inv_depths_d: np.ndarray, axis: int = 0) -
     interpolation between planes; the first and last plane, and flat minima, are not refined, so
     the answer stays inside the planes' range. Returns float32 of cost's shape without `axis`.
     """
-    n = cost.shape[axis]
     i = np.expand_dims(np.argmin(cost, axis=axis), axis)
+    return _refine_minimum(cost, i, cost.shape[axis], inv_depths_d, axis)
+
+
+def _refine_minimum(cost: np.ndarray, i: np.ndarray, n: int, inv_depths_d: np.ndarray, axis: int) -> np.ndarray:
+    """`winner_take_all`'s parabola around the cheapest plane i (kept dims) of the first n along `axis`."""
     c_lo = np.take_along_axis(cost, np.maximum(i - 1, 0), axis).astype(np.float64)
     c_mid = np.take_along_axis(cost, i, axis).astype(np.float64)
     c_hi = np.take_along_axis(cost, np.minimum(i + 1, n - 1), axis).astype(np.float64)
@@ -51,7 +55,11 @@ def winner_take_all(cost: np.ndarray, inv_depths_d: np.ndarray, axis: int = 0) -
     offset = np.where(refine, (c_lo - c_hi) / (2.0 * np.where(refine, curvature, 1.0)), 0.0)
     position = np.squeeze(i + np.clip(offset, -0.5, 0.5), axis)
     inv_depths = np.asarray(inv_depths_d, dtype=np.float64)
-    return np.interp(position, np.arange(n), inv_depths).astype(np.float32)
+    if n == 1:
+        return np.full(position.shape, inv_depths[0], np.float32)
+    lower = np.minimum(position.astype(np.intp), n - 2)  # np.interp's linear pieces, without its search
+    frac = position - lower
+    return (inv_depths[lower] * (1.0 - frac) + inv_depths[lower + 1] * frac).astype(np.float32)
 
 
 def planesweep_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, box: int = 5) -> np.ndarray:
@@ -77,18 +85,18 @@ def _pixel_rows(cost_dhw: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(cost_pe)
 
 
-def _spreads_p(cost_pd: np.ndarray) -> np.ndarray:
-    """Per pixel median over planes - min over planes of a (P, D) array (np.sort on rows is far
-    faster than np.median here)."""
+def _spreads_p(cost_pd: np.ndarray, n: int | None = None) -> np.ndarray:
+    """Per pixel median - min over the first n (all) columns of a (P, D) array; extra columns must be
+    +inf (they sort last). np.sort on rows is far faster than np.median here, more so contiguous."""
     sorted_pd = np.sort(cost_pd, axis=1)
-    n = sorted_pd.shape[1]
+    n = sorted_pd.shape[1] if n is None else n
     return 0.5 * (sorted_pd[:, (n - 1) // 2] + sorted_pd[:, n // 2]) - sorted_pd[:, 0]
 
 
 def cost_spread(cost_dhw: np.ndarray) -> float:
     """s = median over pixels of (median over planes - min over planes), in cost units (>= 0)."""
     cost_dhw = _check_volume(cost_dhw)
-    return float(np.median(_spreads_p(_pixel_rows(cost_dhw)[:, :cost_dhw.shape[0]].numpy())))
+    return float(np.median(_spreads_p(_pixel_rows(cost_dhw).numpy(), cost_dhw.shape[0])))
 
 
 def _schedule(h: int, w: int, directions: Sequence[tuple[int, int]]) -> tuple[torch.Tensor, list[list[int]]]:
@@ -131,7 +139,9 @@ def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
     """
     e = cost_pe.shape[1]
     cost_hwe = cost_pe.view(h, w, e)
-    total_pe = torch.zeros(h * w, e)
+    # numpy asks the kernel for huge pages for large arrays: a path's line is a column, one row of
+    # e values per image row, and with 4 KB pages every such row costs a TLB miss
+    total_pe = torch.from_numpy(np.zeros((h * w, e), np.float32))
     total_hwe = total_pe.view(h, w, e)
     prev_r, lines = _schedule(h, w, directions)
     rows = len(prev_r)
@@ -139,10 +149,15 @@ def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
     state_re[:, -1] = float("inf")
     prev_re, work_re, min_r1 = torch.empty(rows, e), torch.empty(rows, e), torch.empty(rows, 1)
     line_sum_ne = torch.empty(max(h, w), e)
+    # per line: its paths' rows as one (paths, n, e) block, so that adding the line's costs to all of
+    # them, and summing them for the total, are one op each (op count, not bandwidth, bounds the sweep)
+    blocks = [(prev_re[base:base + count * n].view(count, n, e), state_re[base:base + count * n].view(count, n, e),
+               line_sum_ne[:n]) for base, count, n, _, _, _ in lines]
     views = {}  # per number of running rows: the prefixes of the buffers
     for t in range(max(line[5] for line in lines)):
-        running = [line for line in lines if t < line[5]]
-        active = running[-1][0] + running[-1][1] * running[-1][2]
+        running = [k for k, line in enumerate(lines) if t < line[5]]
+        last = lines[running[-1]]
+        active = last[0] + last[1] * last[2]
         if active not in views:
             prev, work = prev_re[:active], work_re[:active]
             views[active] = (prev_r[:active], prev, work, min_r1[:active], prev.view(-1), work.view(-1))
@@ -154,23 +169,21 @@ def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
         torch.minimum(prev_flat[1:], work_flat[:-1], out=prev_flat[1:])
         torch.minimum(prev_flat[:-1], work_flat[1:], out=prev_flat[:-1])
         prev.clamp_(max=p2)
-        for base, count, n, dy, dx, _ in running:
+        for k in running:
+            _, count, _, dy, dx, _ = lines[k]
+            prev_cne, state_cne, line_sum = blocks[k]
             if dx:
                 x = t if dx > 0 else w - 1 - t
                 cost_ne, total_ne = cost_hwe[:, x], total_hwe[:, x]
             else:
                 y = t if dy > 0 else h - 1 - t
                 cost_ne, total_ne = cost_hwe[y], total_hwe[y]
-            for k in range(base, base + count * n, n):
-                torch.add(prev_re[k:k + n], cost_ne, out=state_re[k:k + n])
+            torch.add(prev_cne, cost_ne, out=state_cne)
             if count == 1:
-                total_ne.add_(state_re[base:base + n])
-                continue
-            # paths that share the line are summed in cache first: one pass over the big total
-            torch.add(state_re[base:base + n], state_re[base + n:base + 2 * n], out=line_sum_ne[:n])
-            for k in range(base + 2 * n, base + count * n, n):
-                line_sum_ne[:n].add_(state_re[k:k + n])
-            total_ne.add_(line_sum_ne[:n])
+                total_ne.add_(state_cne[0])
+            else:  # paths that share the line are summed in cache first: one pass over the big total
+                torch.sum(state_cne, dim=0, out=line_sum)
+                total_ne.add_(line_sum)
     return total_pe
 
 
@@ -238,10 +251,13 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
     _check_penalties(p1_factor, p2_factor)
     d, h, w = cost_dhw.shape
     cost_pe = _pixel_rows(cost_dhw)
-    spreads_p = _spreads_p(cost_pe[:, :d].numpy())
+    spreads_p = _spreads_p(cost_pe.numpy(), d)
     spread = float(np.median(spreads_p))
     if spread <= 0.0:
         spread = float(spreads_p.mean())
     with _torch_threads(threads):
         total_pe = _sweep(cost_pe, h, w, p1_factor * spread, p2_factor * spread, _directions(paths, None))
-    return winner_take_all(total_pe[:, :d].numpy(), inv_depths_d, axis=1).reshape(h, w)
+    total = total_pe.numpy()  # contiguous rows: argmin over them is ~2x faster; the scratch column is +inf
+    total[:, d] = np.inf
+    i = np.argmin(total, axis=1)[:, None]
+    return _refine_minimum(total, i, d, inv_depths_d, axis=1).reshape(h, w)

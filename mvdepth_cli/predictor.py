@@ -207,7 +207,9 @@ class Predictor:
 
         cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
         if self.method == "sgm":
-            return classical.sgm_inverse_depth(cost, self.inv_depths, self.sgm_p1, self.sgm_p2).astype(np.float32)
+            # one thread unless asked: ~7000 small sequential ops stall on a busy machine with more
+            return classical.sgm_inverse_depth(cost, self.inv_depths, self.sgm_p1, self.sgm_p2,
+                                               threads=self.threads or 1).astype(np.float32)
         return classical.planesweep_inverse_depth(cost, self.inv_depths, box=self.box).astype(np.float32)
 
     def predict(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],

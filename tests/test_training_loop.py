@@ -72,6 +72,18 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     assert any("val" in r and "l1_inv" in r["val"] for r in rows)
 
 
+def test_resume_with_set_lr_continues_at_that_rate(tmp_path):
+    run = tmp_path / "run"
+    common = [*SMALL, "--out", str(run), "--val-every", "2", "--checkpoint-every", "2", "--lr", "1e-3"]
+    assert CliRunner().invoke(cli, ["train", *common, "--iterations", "2"]).exit_code == 0
+    r = CliRunner().invoke(cli, ["train", *common, "--iterations", "4", "--resume", "--set-lr", "2.5e-4"])
+    assert r.exit_code == 0, r.output
+    steps = [row for row in map(json.loads, (run / "log.jsonl").read_text().splitlines()) if "loss" in row]
+    assert [(row["it"], row["lr"]) for row in steps] == [(1, 1e-3), (2, 1e-3), (3, 2.5e-4), (4, 2.5e-4)]
+    state = torch.load(run / "last.pt", weights_only=True)
+    assert state["optimizer"]["param_groups"][0]["lr"] == 2.5e-4
+
+
 def test_resume_without_a_run_is_a_one_line_error(tmp_path):
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(tmp_path / "none"), "--iterations", "2", "--resume"])
     assert r.exit_code != 0 and "nothing to resume" in r.output and "Traceback" not in r.output

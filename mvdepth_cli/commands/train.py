@@ -28,6 +28,10 @@ def _finite(ctx: click.Context, param: click.Parameter, value: float) -> float:
     return value
 
 
+def _finite_or_none(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
+    return None if value is None else _finite(ctx, param, value)
+
+
 def check_before_writing(data: list[Path], synthetic: int, init: Path | None, out: Path, resume: bool,
                          planes: int, width: float) -> None:
     """Refuse bad inputs before the run folder is made: no data, --init weights that cannot be read
@@ -91,6 +95,9 @@ def _range(value: str) -> tuple[int, int]:
 @click.option("--init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Start from these weights (project checkpoint or the authors' opensource_model.pth.tar).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
+@click.option("--set-lr", type=click.FloatRange(min=0, min_open=True), default=None, callback=_finite_or_none,
+              help="Continue at this learning rate (with --resume: a final low-rate stage; the plateau rule goes on "
+                   "from it).")
 @click.option("--val-fraction", type=click.FloatRange(0, 1, max_open=True), default=0.02, show_default=True)
 @click.option("--val-max", type=click.IntRange(min=1), default=64, show_default=True, help="At most this many validation samples.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="fp32", show_default=True,
@@ -112,7 +119,7 @@ def _range(value: str) -> tuple[int, int]:
 @click.option("--no-flip", is_flag=True, help="Switch off flip augmentation.")
 @click.option("--no-zoom", is_flag=True, help="Switch off zoom augmentation.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, val_fraction, val_max,
+def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, set_lr, val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
             no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
@@ -123,7 +130,7 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
 
     check_before_writing(list(data), synthetic, init, out, resume, planes, width)
     cfg = TrainConfig(out=out, data=list(data), synthetic=synthetic, iterations=iterations, batch_size=batch_size,
-                      lr=lr, planes=planes, width=width, size=size, init=init, resume=resume,
+                      lr=lr, planes=planes, width=width, size=size, init=init, resume=resume, set_lr=set_lr,
                       val_fraction=val_fraction, val_max=val_max, precision=precision, device=device, workers=workers,
                       seed=seed, checkpoint_every=checkpoint_every, val_every=val_every, plateau_after=plateau_after,
                       patience=patience, synthetic_meas=synthetic_meas, repeats=repeats,

@@ -39,6 +39,7 @@ class TrainConfig:
     size: tuple[int, int] = (320, 256)  # (width, height) in pixels
     init: Path | None = None
     resume: bool = False
+    set_lr: float | None = None  # continue at this learning rate (a resumed run's final low-rate stage)
     val_fraction: float = 0.02
     val_max: int = 64
     precision: str = "fp32"
@@ -165,8 +166,10 @@ def train(cfg: TrainConfig) -> Path:
         iteration, best, history = int(state["iteration"]), float(state["best"]), state["history"]
         settings = ModelSettings.from_dict(state["settings"])
         torch.set_rng_state(state["torch_rng"])
-    for g in opt.param_groups:  # a resumed run may be given a new --lr only when it starts fresh
+    for g in opt.param_groups:  # a resumed run keeps its learning rate unless given set_lr
         g.setdefault("initial_lr", cfg.lr)
+        if cfg.set_lr is not None:
+            g["lr"] = cfg.set_lr
     ddp_model = model
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
