@@ -277,9 +277,14 @@ def main() -> None:
 
     cost = np.random.default_rng(0).random((N_PLANES, H, W), dtype=np.float32) * 3
     inv_depths = inverse_depth_planes(N_PLANES)
-    res["sgm_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 4), 1)
+    threads = torch.get_num_threads()
+    res["sgm_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 2), 1)
+    res["sgm_ms_threads"] = {t: median_ms(lambda: sgm_inverse_depth(cost, inv_depths, threads=t),
+                                          max(1, args.reps // 2), 1) for t in sorted({1, threads})}
     res["planesweep_ms"] = median_ms(lambda: planesweep_inverse_depth(cost, inv_depths), args.reps, 1)
-    print(f"SGM per {W}x{H}x{N_PLANES} volume: {res['sgm_ms']:.0f} ms; planesweep: {res['planesweep_ms']:.1f} ms")
+    print(f"SGM per {W}x{H}x{N_PLANES} volume: {res['sgm_ms']:.0f} ms (default: 1 thread; "
+          + ", ".join(f"{t} threads {v:.0f} ms" for t, v in res["sgm_ms_threads"].items())
+          + f"); planesweep: {res['planesweep_ms']:.1f} ms")
 
     rows = {(r["model"], r["precision"]): r for r in res["models"] if not r["compiled"]}
     full_low = rows[("full", "bf16")]
@@ -289,6 +294,7 @@ def main() -> None:
         "default_ge_25fps": best_default["fps"] >= 25.0,
         "full_low_precision_within_1.5x_bound": full_low["x_flop_bound"] <= 1.5,
         "sequence_within_10pct": all(s["ratio"] >= 0.9 for s in res["sequence"]),
+        "sgm_le_100ms": min(res["sgm_ms_threads"].values()) <= 100.0,
     }
     res["load_avg_end"] = list(os.getloadavg())
     print(f"targets: cost volume {res['cost_volume_ms']:.1f} ms (<= 20), default best {best_default['fps']:.1f} FPS "

@@ -304,6 +304,12 @@ def colorize(values_hw: np.ndarray, vmin: float, vmax: float, cmap: int = cv2.CO
              valid: np.ndarray | None = None) -> np.ndarray:
     """Map values linearly from [vmin, vmax] through an OpenCV colour map -> uint8 H x W x 3 RGB;
     non-finite pixels (and pixels outside `valid`, if given) are black."""
+    return np.ascontiguousarray(_colorize_bgr(values_hw, vmin, vmax, cmap, valid)[:, :, ::-1])
+
+
+def _colorize_bgr(values_hw: np.ndarray, vmin: float, vmax: float, cmap: int = cv2.COLORMAP_TURBO,
+                  valid: np.ndarray | None = None) -> np.ndarray:
+    """`colorize` in OpenCV's BGR order (what its PNG encoder takes: no channel flip to copy)."""
     values = np.asarray(values_hw, dtype=np.float64)
     ok = np.isfinite(values) if valid is None else (np.isfinite(values) & valid)
     span = max(float(vmax) - float(vmin), 1e-12)
@@ -314,7 +320,7 @@ def colorize(values_hw: np.ndarray, vmin: float, vmax: float, cmap: int = cv2.CO
     unit *= 255
     bgr = cv2.applyColorMap(np.rint(unit, out=unit).astype(np.uint8), cmap)
     bgr[~ok] = 0
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    return bgr
 
 
 def robust_range(values: np.ndarray, valid: np.ndarray | None = None,
@@ -335,8 +341,9 @@ def write_preview_png(path: str | Path, inv_depth_hw: np.ndarray, vmin: float | 
     inv = np.asarray(inv_depth_hw, dtype=np.float32)
     valid = np.isfinite(inv) & (inv > 0)
     low, high = robust_range(inv, valid)
-    write_png_rgb(path, colorize(inv, low if vmin is None else vmin, high if vmax is None else vmax,
-                                 valid=valid))
+    bgr = _colorize_bgr(inv, low if vmin is None else vmin, high if vmax is None else vmax, valid=valid)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(_encode(".png", bgr))
 
 
 def write_ply(path: str | Path, points_n3: np.ndarray, colors_n3_u8: np.ndarray | None = None) -> None:
