@@ -355,10 +355,17 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
         if world is not None:
             world.close()
     except BaseException as e:
-        if isinstance(e, _Stopped):
-            writer.finish()  # the frames predicted so far are whole: write them
-        else:
+        # the frames predicted so far are whole: write them (also when something else failed, so that
+        # a rerun resumes after them), unless writing is what failed
+        if writer.failed:
             writer.abandon()
+        elif isinstance(e, _Stopped):
+            writer.finish()
+        else:
+            try:
+                writer.finish()
+            except BaseException:  # the first error is the one to report
+                writer.abandon()
         for stage in (rows, world):
             if stage is not None:
                 stage.discard()

@@ -127,6 +127,7 @@ class Writer:
     def __init__(self) -> None:
         self._queue: queue.Queue = queue.Queue(maxsize=WRITE_QUEUE_SIZE)
         self._error: BaseException | None = None
+        self.failed = False  # a task has raised (stays set once its error was handed on)
         self.busy_s = 0.0  # time spent in tasks
         self._thread = threading.Thread(target=self._run, name="mvdepth-writer", daemon=True)
         self._thread.start()
@@ -138,7 +139,7 @@ class Writer:
                 try:
                     task()
                 except BaseException as e:  # raised in the caller's thread
-                    self._error = e
+                    self._error, self.failed = e, True
                 self.busy_s += time.perf_counter() - t0
 
     def _raise(self) -> None:
