@@ -201,3 +201,28 @@ def save_model(path: str | Path, model: MVDepthNet, settings: ModelSettings) -> 
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def average_models(paths: "list[str | Path]") -> tuple[MVDepthNet, ModelSettings]:
+    """The mean of several checkpoints' weights (BatchNorm statistics included) -> (model, settings).
+
+    Averaging the checkpoints along the end of one training run (stochastic weight averaging)
+    gives a model better than any one of them at no cost at run time. All must share their
+    settings (network width, planes, depth range, size, pre-processing).
+    """
+    if len(paths) < 2:
+        raise MvdepthError(f"need at least two checkpoints to average, got {len(paths)}")
+    first_path = Path(paths[0])
+    model, settings = load_model(first_path)
+    sums = {k: v.double().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+    for path in paths[1:]:
+        other, other_settings = load_model(path)
+        if other_settings != settings:
+            raise file_error(Path(path), f"has other settings than {first_path.name} ({other_settings} vs {settings}); "
+                                         "only checkpoints of one network can be averaged")
+        for k, v in other.state_dict().items():
+            if k in sums:
+                sums[k] += v.double()
+    state = model.state_dict()
+    model.load_state_dict({k: (sums[k] / len(paths)).to(v.dtype) if k in sums else v for k, v in state.items()})
+    return model.eval(), settings

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvdepth_cli.checkpoint import AUTHORS_SETTINGS, ModelSettings, load_model, save_model
+from mvdepth_cli.checkpoint import AUTHORS_SETTINGS, ModelSettings, average_models, load_model, save_model
 from mvdepth_cli.errors import MvdepthError
 from mvdepth_cli.model import MVDepthNet
 
@@ -106,3 +106,48 @@ def test_safetensors_without_settings(tmp_path):
     save_file({"x": torch.zeros(2)}, str(tmp_path / "x.safetensors"))
     with pytest.raises(MvdepthError, match="mvdepth_settings"):
         load_model(tmp_path / "x.safetensors")
+
+
+def _saved(path, seed: int, width: float = 0.125, **settings) -> MVDepthNet:
+    torch.manual_seed(seed)
+    model = MVDepthNet(64, width)
+    for module in model.modules():  # BatchNorm statistics are averaged too: make them differ
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-1, 1)
+            module.running_var.uniform_(0.5, 2)
+    save_model(path, model, ModelSettings(width=width, **settings))
+    return model
+
+
+def test_average_models_is_the_mean_of_the_weights(tmp_path):
+    models = [_saved(tmp_path / f"{k}.safetensors", k) for k in range(3)]
+    averaged, settings = average_models([tmp_path / f"{k}.safetensors" for k in range(3)])
+    assert settings == ModelSettings(width=0.125)
+    states = [m.state_dict() for m in models]
+    for key, value in averaged.state_dict().items():
+        if key.endswith("num_batches_tracked"):
+            continue
+        expected = (states[0][key].double() + states[1][key].double() + states[2][key].double()) / 3
+        torch.testing.assert_close(value.double(), expected, rtol=0, atol=1e-6)
+
+
+def test_average_cli_writes_a_loadable_model_and_refuses_mixed_networks(tmp_path):
+    from click.testing import CliRunner
+
+    from mvdepth_cli.cli import cli
+
+    for k in range(2):
+        _saved(tmp_path / f"{k}.safetensors", k)
+    out = tmp_path / "avg.safetensors"
+    r = CliRunner().invoke(cli, ["average", str(tmp_path / "0.safetensors"), str(tmp_path / "1.safetensors"),
+                                 "--out", str(out)])
+    assert r.exit_code == 0 and "averaged 2 checkpoints" in r.output, r.output
+    assert load_model(out)[1] == ModelSettings(width=0.125)
+    _saved(tmp_path / "wide.safetensors", 5, width=0.25)
+    r = CliRunner().invoke(cli, ["average", str(tmp_path / "0.safetensors"), str(tmp_path / "wide.safetensors"),
+                                 "--out", str(tmp_path / "bad.safetensors")])
+    assert r.exit_code != 0 and "wide.safetensors" in r.output and "other settings" in r.output
+    assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.safetensors").exists()
+    r = CliRunner().invoke(cli, ["average", str(tmp_path / "0.safetensors"), "--out", str(tmp_path / "one.safetensors")])
+    assert r.exit_code != 0 and "at least two" in r.output

@@ -5,7 +5,7 @@ import click
 
 COMMANDS: list[click.Command] = []
 
-for _name in ("predict", "sequence", "eval", "train"):
+for _name in ("predict", "sequence", "eval", "train", "average"):
     try:
         _mod = __import__(f"{__name__}.{_name}", fromlist=["command"])
     except ModuleNotFoundError as _e:  # a subcommand not written yet
