@@ -139,9 +139,7 @@ def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
     """
     e = cost_pe.shape[1]
     cost_hwe = cost_pe.view(h, w, e)
-    # numpy asks the kernel for huge pages for large arrays: a path's line is a column, one row of
-    # e values per image row, and with 4 KB pages every such row costs a TLB miss
-    total_pe = torch.from_numpy(np.zeros((h * w, e), np.float32))
+    total_pe = torch.zeros(h * w, e)
     total_hwe = total_pe.view(h, w, e)
     prev_r, lines = _schedule(h, w, directions)
     rows = len(prev_r)
@@ -150,7 +148,7 @@ def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
     prev_re, work_re, min_r1 = torch.empty(rows, e), torch.empty(rows, e), torch.empty(rows, 1)
     line_sum_ne = torch.empty(max(h, w), e)
     # per line: its paths' rows as one (paths, n, e) block, so that adding the line's costs to all of
-    # them, and summing them for the total, are one op each (op count, not bandwidth, bounds the sweep)
+    # them, and summing them for the total, are one op each (each op costs microseconds of dispatch)
     blocks = [(prev_re[base:base + count * n].view(count, n, e), state_re[base:base + count * n].view(count, n, e),
                line_sum_ne[:n]) for base, count, n, _, _, _ in lines]
     views = {}  # per number of running rows: the prefixes of the buffers
