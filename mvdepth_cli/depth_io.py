@@ -133,11 +133,16 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
+def _write_png(path: str | Path, image: np.ndarray) -> None:
+    """Write an image in OpenCV's layout (BGR colour, or one channel) as PNG, atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(_encode(".png", image))
+
+
 def write_png_rgb(path: str | Path, rgb: np.ndarray) -> None:
     """Write uint8 H x W x 3 RGB as PNG, atomically."""
     rgb = np.asarray(rgb, dtype=np.uint8)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(_encode(".png", np.ascontiguousarray(rgb[:, :, ::-1])))
+    _write_png(path, np.ascontiguousarray(rgb[:, :, ::-1]))
 
 
 def write_exr(path: str | Path, array_hw: np.ndarray, channel: str = "Y") -> None:
@@ -193,8 +198,7 @@ def write_depth_png(path: str | Path, depth_m_hw: np.ndarray, scale: float = 500
     """Write depth (m) as a uint16 PNG of round(depth * scale), atomically; returns the number of
     valid depths that did not fit in uint16 and were written as 0 (invalid)."""
     code, n_unfit = depth_to_uint16(depth_m_hw, scale)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(_encode(".png", code))
+    _write_png(path, code)
     return n_unfit
 
 
@@ -341,9 +345,7 @@ def write_preview_png(path: str | Path, inv_depth_hw: np.ndarray, vmin: float | 
     inv = np.asarray(inv_depth_hw, dtype=np.float32)
     valid = np.isfinite(inv) & (inv > 0)
     low, high = robust_range(inv, valid)
-    bgr = _colorize_bgr(inv, low if vmin is None else vmin, high if vmax is None else vmax, valid=valid)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(_encode(".png", bgr))
+    _write_png(path, _colorize_bgr(inv, low if vmin is None else vmin, high if vmax is None else vmax, valid=valid))
 
 
 def write_ply(path: str | Path, points_n3: np.ndarray, colors_n3_u8: np.ndarray | None = None) -> None:
