@@ -357,20 +357,22 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     except BaseException as e:
         # the frames predicted so far are whole: write them (also when something else failed, so that
         # a rerun resumes after them), unless writing is what failed
+        write_error: BaseException | None = None
         if writer.failed:
             writer.abandon()
-        elif isinstance(e, _Stopped):
-            writer.finish()
         else:
             try:
                 writer.finish()
-            except BaseException:  # the first error is the one to report
+            except BaseException as err:
                 writer.abandon()
+                write_error = err
         for stage in (rows, world):
             if stage is not None:
                 stage.discard()
         if not isinstance(e, _Stopped):
-            raise
+            raise  # the first error is the one to report
+        if write_error is not None:
+            raise write_error
         return SequenceResult(out, seq.format, n_pred, n_resumed, skipped, None, notes=seq.notes,
                               warnings=seq.warnings, complete=False)
     finally:
