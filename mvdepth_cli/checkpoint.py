@@ -16,6 +16,7 @@ import os
 import pickle
 import warnings
 import zipfile
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -203,7 +204,7 @@ def save_model(path: str | Path, model: MVDepthNet, settings: ModelSettings) -> 
     return path
 
 
-def average_models(paths: "list[str | Path]") -> tuple[MVDepthNet, ModelSettings]:
+def average_models(paths: Sequence[str | Path]) -> tuple[MVDepthNet, ModelSettings]:
     """The mean of several checkpoints' weights (BatchNorm statistics included) -> (model, settings).
 
     Averaging the checkpoints along the end of one training run (stochastic weight averaging)
