@@ -278,13 +278,13 @@ def main() -> None:
     cost = np.random.default_rng(0).random((N_PLANES, H, W), dtype=np.float32) * 3
     inv_depths = inverse_depth_planes(N_PLANES)
     threads = torch.get_num_threads()
-    res["sgm_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 2), 1)
     res["sgm_ms_threads"] = {t: median_ms(lambda: sgm_inverse_depth(cost, inv_depths, threads=t),
                                           max(1, args.reps // 2), 1) for t in sorted({1, threads})}
+    res["sgm_ms"] = res["sgm_ms_threads"][1]  # the default: one thread
     res["planesweep_ms"] = median_ms(lambda: planesweep_inverse_depth(cost, inv_depths), args.reps, 1)
-    print(f"SGM per {W}x{H}x{N_PLANES} volume: {res['sgm_ms']:.0f} ms (default: 1 thread; "
-          + ", ".join(f"{t} threads {v:.0f} ms" for t, v in res["sgm_ms_threads"].items())
-          + f"); planesweep: {res['planesweep_ms']:.1f} ms")
+    print(f"SGM per {W}x{H}x{N_PLANES} volume: "
+          + ", ".join(f"{t} thread{'s' * (t > 1)} {v:.0f} ms" for t, v in res["sgm_ms_threads"].items())
+          + f" (default: 1); planesweep: {res['planesweep_ms']:.1f} ms")
 
     rows = {(r["model"], r["precision"]): r for r in res["models"] if not r["compiled"]}
     full_low = rows[("full", "bf16")]
