@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from mvdepth_cli import native
 from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
 from mvdepth_cli.classical import planesweep_inverse_depth, sgm_inverse_depth
 from mvdepth_cli.cost_volume import cost_volume_fast, cost_volume_torch, normalize_image
@@ -278,13 +279,20 @@ def main() -> None:
     cost = np.random.default_rng(0).random((N_PLANES, H, W), dtype=np.float32) * 3
     inv_depths = inverse_depth_planes(N_PLANES)
     threads = torch.get_num_threads()
+    res["sgm_native"] = native.kernels() is not None
     res["sgm_ms_threads"] = {t: median_ms(lambda: sgm_inverse_depth(cost, inv_depths, threads=t),
                                           max(1, args.reps // 2), 1) for t in sorted({1, threads})}
-    res["sgm_ms"] = res["sgm_ms_threads"][1]  # the default: one thread
+    res["sgm_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 2), 1)  # default
+    before = native.use_native(False)
+    try:  # the numpy / torch code that runs where the kernels were not built (one thread, its default)
+        res["sgm_torch_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 4), 1)
+    finally:
+        native.use_native(before)
     res["planesweep_ms"] = median_ms(lambda: planesweep_inverse_depth(cost, inv_depths), args.reps, 1)
-    print(f"SGM per {W}x{H}x{N_PLANES} volume: "
+    print(f"SGM per {W}x{H}x{N_PLANES} volume ({'compiled kernels' if res['sgm_native'] else 'torch code'}): "
           + ", ".join(f"{t} thread{'s' * (t > 1)} {v:.0f} ms" for t, v in res["sgm_ms_threads"].items())
-          + f" (default: 1); planesweep: {res['planesweep_ms']:.1f} ms")
+          + f", default {res['sgm_ms']:.0f} ms; without the compiled kernels {res['sgm_torch_ms']:.0f} ms "
+          f"({res['sgm_torch_ms'] / res['sgm_ms']:.1f}x); planesweep: {res['planesweep_ms']:.1f} ms")
 
     rows = {(r["model"], r["precision"]): r for r in res["models"] if not r["compiled"]}
     full_low = rows[("full", "bf16")]
@@ -294,7 +302,7 @@ def main() -> None:
         "default_ge_25fps": best_default["fps"] >= 25.0,
         "full_low_precision_within_1.5x_bound": full_low["x_flop_bound"] <= 1.5,
         "sequence_within_10pct": all(s["ratio"] >= 0.9 for s in res["sequence"]),
-        "sgm_le_100ms": min(res["sgm_ms_threads"].values()) <= 100.0,
+        "sgm_le_100ms": res["sgm_ms"] <= 100.0,
     }
     res["load_avg_end"] = list(os.getloadavg())
     print(f"targets: cost volume {res['cost_volume_ms']:.1f} ms (<= 20), default best {best_default['fps']:.1f} FPS "

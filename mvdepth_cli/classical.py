@@ -8,12 +8,16 @@ labels neighbouring inverse depths, which is what the SGM penalties P1 / P2 assu
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from functools import partial
 
 import cv2
 import numpy as np
 import torch
+
+from . import native
 
 # Directions of travel (dy, dx) of the aggregation paths; pixel p takes over from p - (dy, dx).
 SGM_PATHS: dict[int, tuple[tuple[int, int], ...]] = {
@@ -53,8 +57,13 @@ def _refine_minimum(cost: np.ndarray, i: np.ndarray, n: int, inv_depths_d: np.nd
     curvature = c_lo - 2.0 * c_mid + c_hi
     refine = (i > 0) & (i < n - 1) & (curvature > 0)
     offset = np.where(refine, (c_lo - c_hi) / (2.0 * np.where(refine, curvature, 1.0)), 0.0)
-    position = np.squeeze(i + np.clip(offset, -0.5, 0.5), axis)
+    return _label_to_inv_depth(np.squeeze(i + np.clip(offset, -0.5, 0.5), axis), inv_depths_d)
+
+
+def _label_to_inv_depth(position: np.ndarray, inv_depths_d: np.ndarray) -> np.ndarray:
+    """Fractional plane index (float64, within [0, D-1]) -> inverse depth float32, linear between planes."""
     inv_depths = np.asarray(inv_depths_d, dtype=np.float64)
+    n = len(inv_depths)
     if n == 1:
         return np.full(position.shape, inv_depths[0], np.float32)
     lower = np.minimum(position.astype(np.intp), n - 2)  # np.interp's linear pieces, without its search
@@ -96,6 +105,8 @@ def _spreads_p(cost_pd: np.ndarray, n: int | None = None) -> np.ndarray:
 def cost_spread(cost_dhw: np.ndarray) -> float:
     """s = median over pixels of (median over planes - min over planes), in cost units (>= 0)."""
     cost_dhw = _check_volume(cost_dhw)
+    if native.kernels() is not None:
+        return float(np.median(_native_rows(cost_dhw, _workers(None), spreads=True)[1]))
     return float(np.median(_spreads_p(_pixel_rows(cost_dhw).numpy(), cost_dhw.shape[0])))
 
 
@@ -185,10 +196,73 @@ def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
     return total_pe
 
 
+def _native_passes(directions: Sequence[tuple[int, int]]) -> list[tuple[bool, int]]:
+    """Directions -> raster passes of the compiled sweep, (backward, 4-bit path mask) each; a direction
+    given twice goes to a further pass, so that it is counted twice as in `_sweep`."""
+    passes: list[list[int]] = [[0, 0]]  # masks of forward, backward passes, in pairs
+    for dy, dx in directions:
+        backward = dy < 0 or (dy == 0 and dx < 0)
+        bit = 1 << (0 if dy == 0 else 3 if dx == 0 else 1 if dx == dy else 2)
+        for pair in passes:
+            if not pair[backward] & bit:
+                pair[backward] |= bit
+                break
+        else:
+            passes.append([0, 0])
+            passes[-1][backward] = bit
+    return [(bool(b), mask) for pair in passes for b, mask in enumerate(pair) if mask]
+
+
+def _sweep_native(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
+                  directions: Sequence[tuple[int, int]], workers: int) -> list[np.ndarray]:
+    """`_sweep` by the compiled kernels: arrays (H*W, E) whose sum is the aggregation, one for the
+    forward and one for the backward raster passes (so the sums are the same on 1 or 2 threads);
+    with workers >= 2 the two run at once."""
+    kernels = native.kernels()
+    d = cost_pe.shape[1] - 1
+    passes = _native_passes(directions)
+    groups = [group for group in ([p for p in passes if not p[0]], [p for p in passes if p[0]]) if group]
+    totals = [np.empty_like(cost_pe) for _ in groups]
+
+    def run(group: list[tuple[bool, int]], total: np.ndarray) -> None:
+        for k, (backward, mask) in enumerate(group):
+            kernels.sgm_pass(cost_pe, total, h, w, d, d + 1, p1, p2, backward, mask, k > 0)
+
+    calls = [partial(run, group, total) for group, total in zip(groups, totals)]
+    if workers >= 2:
+        native.run_parallel(calls)
+    else:
+        for call in calls:
+            call()
+    return totals
+
+
+def _native_rows(cost_dhw: np.ndarray, workers: int, spreads: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """`_pixel_rows` (as numpy) and, if asked, `_spreads_p` by the compiled kernels, rows split over workers."""
+    kernels = native.kernels()
+    d, h, w = cost_dhw.shape
+    rows_pe = np.empty((h * w, d + 1), np.float32)
+    spreads_p = np.empty(h * w, np.float32) if spreads else np.empty(1, np.float32)
+    edges = np.linspace(0, h, min(workers, h) + 1).round().astype(int)
+    native.run_parallel([partial(kernels.pixel_rows, cost_dhw, rows_pe, spreads_p, d, h, w, d + 1, int(y0), int(y1),
+                                 spreads) for y0, y1 in zip(edges[:-1], edges[1:])])
+    return rows_pe, spreads_p if spreads else None
+
+
+def _workers(threads: int | None) -> int:
+    """Threads for the compiled kernels: `threads`, or (None) this machine's cores (at most 8)."""
+    if threads is None:
+        return max(1, min(os.cpu_count() or 1, 8))
+    return int(threads)
+
+
 def _directions(paths: int, directions: Sequence[tuple[int, int]] | None) -> Sequence[tuple[int, int]]:
     if directions is not None:
         if len(directions) == 0:
             raise ValueError("need at least one path direction")
+        for dy, dx in directions:
+            if (dy, dx) == (0, 0) or max(abs(dy), abs(dx)) != 1:
+                raise ValueError(f"path direction must be one of the 8 neighbours, got {(dy, dx)}")
         return directions
     if paths not in SGM_PATHS:
         raise ValueError(f"paths must be one of {sorted(SGM_PATHS)}, got {paths}")
@@ -200,8 +274,7 @@ def _torch_threads(threads: int | None) -> Iterator[None]:
     """Run the block with torch's intra-op thread count at `threads` (None: as it is)."""
     before = torch.get_num_threads()
     if threads is not None:
-        if int(threads) != threads or threads < 1:
-            raise ValueError(f"threads must be a positive integer or None, got {threads}")
+        _check_threads(threads)
         torch.set_num_threads(int(threads))
     try:
         with torch.inference_mode():
@@ -210,34 +283,49 @@ def _torch_threads(threads: int | None) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def _check_threads(threads: int | None) -> None:
+    if threads is not None and (int(threads) != threads or threads < 1):
+        raise ValueError(f"threads must be a positive integer or None, got {threads}")
+
+
 def _check_penalties(p1: float, p2: float) -> None:
     if not (np.isfinite(p1) and np.isfinite(p2) and p1 >= 0 and p2 >= 0):
         raise ValueError(f"SGM penalties must be finite and >= 0, got P1={p1}, P2={p2}")
 
 
 def sgm_aggregate(cost_dhw: np.ndarray, p1: float, p2: float, paths: int = 8,
-                  directions: Sequence[tuple[int, int]] | None = None, threads: int | None = 1) -> np.ndarray:
+                  directions: Sequence[tuple[int, int]] | None = None, threads: int | None = None) -> np.ndarray:
     """Semi-global aggregation (D, H, W) float32: sum over paths r of
     L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d+-1) + P1, min_k L_r(p-r, k) + P2) - min_k L_r(p-r, k),
     with L_r = C where the path enters the image. `paths` 8 (axis-aligned and diagonal) or 4
     (axis-aligned); `directions` (dy, dx) pairs instead pick the paths, e.g. one for tests.
 
-    `threads`: torch threads for the sweep's ops (None: torch's setting). The default 1 is on
-    purpose: the ~7000 sequential ops take ~10 us each; 2 threads make them ~1.3x faster on an
-    idle 2-core machine, but while other processes hold the cores every op can wait for a
-    descheduled thread (measured 0.3-20 s per 320x256x64 volume, against 0.13-0.3 s on one).
+    `threads`: with the compiled kernels (`native`), the forward and backward raster passes run on
+    two threads when threads >= 2 (None: this machine's cores). Without them the sweep is ~7000
+    small torch ops, and None means one thread: 2 make them ~1.3x faster on an idle 2-core
+    machine, but while other processes hold the cores every op can wait for a descheduled thread
+    (measured 0.3-20 s per 320x256x64 volume, against 0.13-0.3 s on one).
     """
     cost_dhw = _check_volume(cost_dhw)
     _check_penalties(p1, p2)
+    _check_threads(threads)
     d, h, w = cost_dhw.shape
-    cost_pe = _pixel_rows(cost_dhw)
-    with _torch_threads(threads):
-        total_pe = _sweep(cost_pe, h, w, float(p1), float(p2), _directions(paths, directions))
-    return cv2.transpose(total_pe.numpy())[:d].reshape(d, h, w)  # rows 0..D-1 of the transpose: contiguous
+    directions = _directions(paths, directions)
+    if native.kernels() is not None:
+        cost_pe, _ = _native_rows(cost_dhw, _workers(threads), spreads=False)
+        totals = _sweep_native(cost_pe, h, w, float(p1), float(p2), directions, min(_workers(threads), 2))
+        total_pe = totals[0]
+        for other in totals[1:]:
+            np.add(total_pe, other, out=total_pe)
+    else:
+        cost_pe = _pixel_rows(cost_dhw)
+        with _torch_threads(1 if threads is None else threads):
+            total_pe = _sweep(cost_pe, h, w, float(p1), float(p2), directions).numpy()
+    return cv2.transpose(total_pe)[:d].reshape(d, h, w)  # rows 0..D-1 of the transpose: contiguous
 
 
 def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor: float = 2.0,
-                      p2_factor: float = 64.0, paths: int = 8, threads: int | None = 1) -> np.ndarray:
+                      p2_factor: float = 64.0, paths: int = 8, threads: int | None = None) -> np.ndarray:
     """SGM inverse depth (H, W) float32, 1/m: P1 = p1_factor s, P2 = p2_factor s with s = `cost_spread`,
     `sgm_aggregate` (paths, threads as there), then `winner_take_all` with its parabola.
 
@@ -247,15 +335,29 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
     """
     cost_dhw = _check_volume(cost_dhw, inv_depths_d)
     _check_penalties(p1_factor, p2_factor)
+    _check_threads(threads)
     d, h, w = cost_dhw.shape
-    cost_pe = _pixel_rows(cost_dhw)
-    spreads_p = _spreads_p(cost_pe.numpy(), d)
+    directions = _directions(paths, None)
+    kernels = native.kernels()
+    if kernels is not None:
+        cost_pe, spreads_p = _native_rows(cost_dhw, _workers(threads), spreads=True)
+    else:
+        cost_pe = _pixel_rows(cost_dhw)
+        spreads_p = _spreads_p(cost_pe.numpy(), d)
     spread = float(np.median(spreads_p))
     if spread <= 0.0:
         spread = float(spreads_p.mean())
-    with _torch_threads(threads):
-        total_pe = _sweep(cost_pe, h, w, p1_factor * spread, p2_factor * spread, _directions(paths, None))
-    total = total_pe.numpy()  # contiguous rows: argmin over them is ~2x faster; the scratch column is +inf
-    total[:, d] = np.inf
+    p1, p2 = p1_factor * spread, p2_factor * spread
+    if kernels is not None:
+        totals = _sweep_native(cost_pe, h, w, p1, p2, directions, min(_workers(threads), 2))
+        second = totals[-1]  # ignored where there is one
+        position = np.empty(h * w, np.float64)
+        edges = np.linspace(0, h * w, _workers(threads) + 1).round().astype(int)
+        native.run_parallel([partial(kernels.select_minimum, totals[0], second, position, d, d + 1, int(first),
+                                     int(stop), len(totals) > 1) for first, stop in zip(edges[:-1], edges[1:])])
+        return _label_to_inv_depth(position, inv_depths_d).reshape(h, w)
+    with _torch_threads(1 if threads is None else threads):
+        total = _sweep(cost_pe, h, w, p1, p2, directions).numpy()
+    total[:, d] = np.inf  # contiguous rows: argmin over them is ~2x faster than over the first d columns
     i = np.argmin(total, axis=1)[:, None]
     return _refine_minimum(total, i, d, inv_depths_d, axis=1).reshape(h, w)

@@ -1,6 +1,6 @@
 """The plane-sweep cost volume of paper Eq. 2: absolute differences summed over colour channels,
-averaged over measurement frames. Two paths that agree: OpenCV (fast, inference) and torch
-(differentiable, batched, also on CUDA).
+averaged over measurement frames. Paths that agree: a compiled kernel, or OpenCV warps where it
+was not built (fast, inference), and torch (differentiable, batched, also on CUDA).
 
 Images are normalised, float32, H x W x 3 (OpenCV path) or B x 3 x H x W (torch path).
 Homographies take *reference* pixels to *measurement* pixels (`geometry.plane_homographies`):
@@ -12,26 +12,27 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+from types import ModuleType
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import native
+from .native import run_parallel
+
 IMAGE_MEAN = 81.0
 IMAGE_STD = 35.0
 _WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-_POOL_LOCK = threading.Lock()
 _CV_THREADS_LOCK = threading.Lock()
 
 
 def _reset_after_fork() -> None:
-    """A forked child (e.g. a DataLoader worker) has none of the parent's pool threads: start afresh."""
-    global _POOL_LOCK, _CV_THREADS_LOCK
-    _POOLS.clear()
-    _POOL_LOCK, _CV_THREADS_LOCK = threading.Lock(), threading.Lock()
+    """A forked child may inherit the lock held: start afresh."""
+    global _CV_THREADS_LOCK
+    _CV_THREADS_LOCK = threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
@@ -73,27 +74,24 @@ def _sweep_planes(planes: range, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np
         cv2.transform(bufs[0], weights_13, dst=cost_dhw[d])
 
 
-def _executor(workers: int) -> ThreadPoolExecutor:
-    with _POOL_LOCK:
-        if workers not in _POOLS:
-            _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="mvdepth-cost")
-        return _POOLS[workers]
-
-
 def cost_volume_fast(
     ref_hw3: np.ndarray,
     meas_list_hw3: Sequence[np.ndarray],
     homs_list_d33: Sequence[np.ndarray],
     out_dhw: np.ndarray | None = None,
     threads: int | None = None,
+    planes_last: bool = False,
 ) -> np.ndarray:
-    """Cost volume (D, H, W) float32 by OpenCV warps, for inference.
+    """Cost volume (D, H, W) float32 for inference: the compiled kernel (`native`) where it was
+    built, else OpenCV warps (the same numbers to ~1e-4: sample positions in float32).
 
     ref_hw3, meas_list_hw3[m]: normalised float32 H x W x 3 (all the same size);
     homs_list_d33[m]: (D, 3, 3) reference-pixel -> measurement-pixel homographies of frame m;
-    out_dhw: optional C-contiguous float32 (D, H, W) array to fill. threads: planes are split over
-    this many threads (None = `cv2.getNumThreads()`); OpenCV's own threading is off meanwhile, as
-    parallelising each small warp costs more than it gains (and stalls on a busy machine).
+    planes_last: the (D, H, W) result is a view of (H, W, D) memory (`cost.transpose(1, 2, 0)` is
+    C-contiguous), the layout of a channels_last network input; out_dhw: optional float32 (D, H, W)
+    array of that layout to fill. threads: the work is split over this many threads (None =
+    `cv2.getNumThreads()`); OpenCV's own threading is off meanwhile, as parallelising each small
+    warp costs more than it gains (and stalls on a busy machine).
     """
     if len(meas_list_hw3) == 0 or len(meas_list_hw3) != len(homs_list_d33):
         raise ValueError("need one (D, 3, 3) homography stack per measurement image, and at least one image")
@@ -102,13 +100,49 @@ def cost_volume_fast(
     ref_hw3 = np.ascontiguousarray(ref_hw3, dtype=np.float32)
     meas_list_hw3 = [np.ascontiguousarray(m, dtype=np.float32) for m in meas_list_hw3]
     if out_dhw is None:
-        cost_dhw = np.empty((n_planes, h, w), np.float32)
-    elif out_dhw.shape != (n_planes, h, w) or out_dhw.dtype != np.float32 or not out_dhw.flags.c_contiguous:
-        raise ValueError(f"out_dhw must be C-contiguous float32 {(n_planes, h, w)}, "
-                         f"got {out_dhw.dtype} {out_dhw.shape}")
+        cost = np.empty((h, w, n_planes) if planes_last else (n_planes, h, w), np.float32)
     else:
-        cost_dhw = out_dhw
+        cost = out_dhw.transpose(1, 2, 0) if planes_last else out_dhw
+        if out_dhw.shape != (n_planes, h, w) or out_dhw.dtype != np.float32 or not cost.flags.c_contiguous:
+            raise ValueError(f"out_dhw must be float32 {(n_planes, h, w)}, C-contiguous "
+                             f"{'as (H, W, D)' if planes_last else ''}, got {out_dhw.dtype} {out_dhw.shape}")
     workers = max(1, min(cv2.getNumThreads() if threads is None else int(threads), n_planes))
+    kernels = native.kernels()
+    if kernels is not None:
+        _cost_native(kernels, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
+    elif planes_last:
+        cost[...] = planes_last_copy(_cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33,
+                                                  np.empty((n_planes, h, w), np.float32), workers), workers)
+    else:
+        _cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33, cost, workers)
+    return cost.transpose(2, 0, 1) if planes_last else cost
+
+
+def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
+                 homs_list_d33: Sequence[np.ndarray], cost: np.ndarray, planes_last: bool, workers: int) -> None:
+    """Fill cost ((D, H, W), or (H, W, D) where planes_last) by the compiled kernel, rows split over workers.
+
+    It takes 4-channel pixels (one SSE load per tap pair) and measurement images with a border of
+    zeros (taps outside read 0 without a branch): 1 pixel before, 2 after."""
+    h, w = ref_hw3.shape[:2]
+    ref4 = np.zeros((h, w, 4), np.float32)
+    ref4[..., :3] = ref_hw3
+    padded = []
+    for meas_hw3 in meas_list_hw3:
+        meas4 = np.zeros((h + 3, w + 3, 4), np.float32)
+        meas4[1:h + 1, 1:w + 1, :3] = meas_hw3
+        padded.append(meas4)
+    homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33]))
+    n_planes = homs.shape[1]
+    edges = np.linspace(0, h, min(workers, h) + 1).round().astype(int)
+    run_parallel([partial(kernels.cost_rows, ref4, padded, homs, cost, n_planes, h, w, int(y0), int(y1), planes_last)
+                  for y0, y1 in zip(edges[:-1], edges[1:])])
+
+
+def _cost_opencv(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_list_d33: Sequence[np.ndarray],
+                 cost_dhw: np.ndarray, workers: int) -> np.ndarray:
+    """Fill cost_dhw by OpenCV warps, planes split over workers."""
+    n_planes = len(cost_dhw)
     if workers == 1:
         _sweep_planes(range(n_planes), ref_hw3, meas_list_hw3, homs_list_d33, cost_dhw)
         return cost_dhw
@@ -116,10 +150,8 @@ def cost_volume_fast(
         cv_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)
         try:
-            jobs = [_executor(workers).submit(_sweep_planes, range(k, n_planes, workers), ref_hw3, meas_list_hw3,
-                                              homs_list_d33, cost_dhw) for k in range(workers)]
-            for job in jobs:
-                job.result()
+            run_parallel([partial(_sweep_planes, range(k, n_planes, workers), ref_hw3, meas_list_hw3, homs_list_d33,
+                                  cost_dhw) for k in range(workers)])
         finally:
             cv2.setNumThreads(cv_threads)
     return cost_dhw
@@ -164,7 +196,7 @@ def cost_volume_torch(
     return cost_bdhw / n_meas
 
 
-def planes_last(cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
+def planes_last_copy(cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
     """(D, H, W) float32 -> a (H, W, D) copy: the memory layout of a channels_last network input.
 
     Rows are split over `threads` (None = `cv2.getNumThreads()`); ~2x faster than torch's transposing copy.
@@ -180,9 +212,5 @@ def planes_last(cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
         r0, r1 = edges[k], edges[k + 1]
         cv2.transpose(cost_dhw[:, r0:r1].reshape(d, -1), dst=out_nd[r0 * w:r1 * w])
 
-    if workers == 1:
-        rows(0)
-    else:
-        for job in [_executor(workers).submit(rows, k) for k in range(workers)]:
-            job.result()
+    run_parallel([partial(rows, k) for k in range(workers)])
     return out_hwd

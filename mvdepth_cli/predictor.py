@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .checkpoint import ModelSettings, load_model
-from .cost_volume import authors_sampling, cost_volume_fast, cost_volume_torch, normalize_image, planes_last
+from .cost_volume import authors_sampling, cost_volume_fast, cost_volume_torch, normalize_image, planes_last_copy
 from .errors import MvdepthError, MvdepthWarning
 from .model import fold_batchnorm
 from .geometry import baseline_m, inverse_depth_planes, is_rotation, plane_homographies, relative_pose, scale_intrinsics
@@ -154,7 +154,10 @@ class Predictor:
 
     def cost_volume(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
                     ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Resize to the network size and build the cost volume -> (ref normalised hw3, cost_dhw)."""
+        """Resize to the network size and build the cost volume -> (ref normalised hw3, cost_dhw).
+
+        For the network, cost_dhw is a (D, H, W) view of (H, W, D) memory (the network's
+        channels_last input, so that `infer` copies nothing); C-contiguous for the classical methods."""
         Ks = [np.asarray(k, np.float64) for k in K] if isinstance(K, (list, tuple)) else \
             [np.asarray(K, np.float64)] * (1 + len(meas_rgbs))
         if len(meas_rgbs) == 0:
@@ -185,7 +188,8 @@ class Predictor:
             cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],
                                      torch.from_numpy(np.stack(homs)).to(self.device)[None])[0]
             return imgs[0], cost
-        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=self.threads)
+        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=self.threads,
+                                         planes_last=self.method == "network")
 
     @torch.inference_mode()
     def infer(self, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -195,8 +199,11 @@ class Predictor:
             # a 1 x H x W x C array seen as (1, C, H, W) has channels_last strides (batch stride
             # included: torch.cat falls back to NCHW for a tensor made by permute(2, 0, 1)[None])
             ref = torch.from_numpy(np.ascontiguousarray(ref_norm_hw3))[None].permute(0, 3, 1, 2)
-            if isinstance(cost_dhw, np.ndarray):  # cv2's transpose beats torch's transposing copy ~2x
-                cost = torch.from_numpy(planes_last(cost_dhw, self.threads))[None].permute(0, 3, 1, 2)
+            if isinstance(cost_dhw, np.ndarray):
+                cost_hwd = cost_dhw.transpose(1, 2, 0)  # `cost_volume` makes it in this layout
+                if not cost_hwd.flags.c_contiguous or cost_hwd.dtype != np.float32:
+                    cost_hwd = planes_last_copy(cost_dhw, self.threads)  # beats torch's transposing copy ~2x
+                cost = torch.from_numpy(cost_hwd)[None].permute(0, 3, 1, 2)
             else:
                 cost = cost_dhw[None]
             # .to keeps the channels_last strides; asking for them in .to is ~3x slower on CPU
@@ -207,9 +214,8 @@ class Predictor:
 
         cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
         if self.method == "sgm":
-            # one thread unless asked: ~7000 small sequential ops stall on a busy machine with more
             return classical.sgm_inverse_depth(cost, self.inv_depths, self.sgm_p1, self.sgm_p2,
-                                               threads=self.threads or 1).astype(np.float32)
+                                               threads=self.threads).astype(np.float32)
         return classical.planesweep_inverse_depth(cost, self.inv_depths, box=self.box).astype(np.float32)
 
     def predict(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],

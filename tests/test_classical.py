@@ -1,14 +1,44 @@
 """Classical baselines: SGM aggregation against a plain per-pixel loop, SGM vs winner-take-all on a
-synthetic textureless scene, uniform costs, and the parabola refinement against closed forms."""
+synthetic textureless scene, uniform costs, and the parabola refinement against closed forms.
+
+Every test runs twice: with the compiled kernels (`native`, skipped where they were not built)
+and with the numpy / torch code."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from mvdepth_cli import classical, geometry
+from mvdepth_cli import classical, geometry, native
 
 PLANES_64 = geometry.inverse_depth_planes(64, 0.5, 50.0)
+
+
+@pytest.fixture(autouse=True, params=["native", "torch"])
+def backend(request: pytest.FixtureRequest) -> str:
+    if request.param == "native" and not native.available():
+        pytest.skip("the compiled kernels were not built")
+    before = native.use_native(request.param == "native")
+    yield request.param
+    native.use_native(before)
+
+
+@pytest.mark.parametrize("shape", [(64, 23, 37), (13, 9, 21), (5, 4, 17), (1, 3, 3)])
+def test_compiled_and_torch_sweeps_agree(backend: str, shape: tuple[int, int, int]) -> None:
+    # plane counts that are not a power of 2 pad the median's sorting network; widths not a multiple of 16
+    if backend != "native":
+        pytest.skip("compares the compiled kernels with the torch code")
+    cost = np.random.default_rng(sum(shape)).uniform(0.0, 3.0, shape).astype(np.float32)
+    planes = geometry.inverse_depth_planes(shape[0], 0.5, 50.0) if shape[0] > 1 else np.array([0.5])
+    fast = (classical.cost_spread(cost), classical.sgm_aggregate(cost, 0.3, 2.0, threads=2),
+            classical.sgm_inverse_depth(cost, planes, threads=2), classical.sgm_inverse_depth(cost, planes, threads=1))
+    native.use_native(False)
+    slow = (classical.cost_spread(cost), classical.sgm_aggregate(cost, 0.3, 2.0),
+            classical.sgm_inverse_depth(cost, planes))
+    assert fast[0] == pytest.approx(slow[0], rel=1e-6)
+    np.testing.assert_allclose(fast[1], slow[1], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(fast[2], slow[2], rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(fast[2], fast[3])  # the same numbers on one thread or two
 
 
 def sgm_path_loop(cost_dhw: np.ndarray, p1: float, p2: float, dy: int, dx: int) -> np.ndarray:

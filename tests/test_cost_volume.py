@@ -1,8 +1,10 @@
 import numpy as np
+import pytest
 import torch
 
+from mvdepth_cli import native
 from mvdepth_cli.cost_volume import authors_sampling, cost_volume_fast, cost_volume_torch, normalize_image
-from mvdepth_cli.geometry import inverse_depth_planes, plane_homographies, relative_pose
+from mvdepth_cli.geometry import inverse_depth_planes, plane_homographies, pose_from_tq, relative_pose
 
 from conftest import plane_scene
 
@@ -79,3 +81,59 @@ def test_normalize_image_orders_and_scales():
     n = normalize_image(rgb)
     assert n[0, 0, 0] == np.float32(1.0) and n[0, 0, 2] == np.float32(-81 / 35)
     assert normalize_image(rgb, bgr=True)[0, 0, 2] == np.float32(1.0)
+
+
+def _opencv_and_native(fn):
+    """fn() with the compiled kernel off, then on (skipped where it was not built)."""
+    if not native.available():
+        pytest.skip("the compiled kernels were not built")
+    before = native.use_native(False)
+    try:
+        slow = fn()
+        native.use_native(True)
+        return slow, fn()
+    finally:
+        native.use_native(before)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_compiled_kernel_matches_opencv_warps(threads):
+    # a rotation and a baseline that take parts of every plane out of view, and the horizon (z = 0)
+    # crossing the image in one frame; odd sizes so no row split or 4-pixel block is even
+    rng = np.random.default_rng(5)
+    h, w = 37, 53
+    ref_n = rng.normal(size=(h, w, 3)).astype(np.float32)
+    meas_n = [rng.normal(size=(h, w, 3)).astype(np.float32) for _ in range(2)]
+    K = np.array([[40.0, 0, 26], [0, 40.0, 18], [0, 0, 1]])
+    inv_depths = inverse_depth_planes(16, 0.5, 50.0)
+    poses = [pose_from_tq([0.3, -0.1, 0.05], [0.02, 0.05, -0.03, 1.0]), pose_from_tq([-0.2, 0.2, 0.1], [0, 0, 0, 1.0])]
+    homs = [plane_homographies(K, K, T, inv_depths) for T in poses]
+    horizon = homs[1].copy()
+    horizon[:, 2] = [0.02, 0.0, -0.5]  # z = 0.02 x - 0.5: 0 at x = 25
+    homs[1] = horizon
+    slow, fast = _opencv_and_native(lambda: cost_volume_fast(ref_n, meas_n, homs, threads=threads))
+    assert np.isfinite(fast).all()
+    # the same sampling in float64 positions: equal to float32 rounding
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-5)
+
+
+def test_planes_last_layout_holds_the_same_volume():
+    inv_depths = inverse_depth_planes(8, 0.5, 50.0)
+    ref_n, meas_n, homs = _volume(plane_scene(1.5, n_meas=2, height=24, width=40), inv_depths)
+    planes = cost_volume_fast(ref_n, meas_n, homs)
+    for use in (False, True):
+        if use and not native.available():
+            continue
+        before = native.use_native(use)
+        try:
+            last = cost_volume_fast(ref_n, meas_n, homs, planes_last=True)
+            out = np.empty((24, 40, 8), np.float32).transpose(2, 0, 1)
+            filled = cost_volume_fast(ref_n, meas_n, homs, out_dhw=out, planes_last=True)
+        finally:
+            native.use_native(before)
+        assert last.shape == (8, 24, 40) and last.transpose(1, 2, 0).flags.c_contiguous
+        assert filled is out or np.shares_memory(filled, out)
+        np.testing.assert_allclose(last, planes, atol=1e-5)
+        np.testing.assert_allclose(filled, planes, atol=1e-5)
+    with pytest.raises(ValueError, match="out_dhw"):  # a C-contiguous (D, H, W) array is not planes-last memory
+        cost_volume_fast(ref_n, meas_n, homs, out_dhw=np.empty((8, 24, 40), np.float32), planes_last=True)

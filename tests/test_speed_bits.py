@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from mvdepth_cli.cost_volume import cost_volume_fast, normalize_image, planes_last
+from mvdepth_cli.cost_volume import cost_volume_fast, normalize_image, planes_last_copy
 from mvdepth_cli.errors import MvdepthError
 from mvdepth_cli.flops import count_flops, layer_macs
 from mvdepth_cli.geometry import inverse_depth_planes, plane_homographies, relative_pose
@@ -83,10 +83,10 @@ def test_cost_volume_fills_the_given_buffer_and_rejects_a_bad_one():
 
 
 @pytest.mark.parametrize("shape", [(64, 24, 40), (5, 7, 3), (3, 1, 9)])
-def test_planes_last_is_a_transpose(shape):
+def test_planes_last_copy_is_a_transpose(shape):
     cost = np.random.default_rng(1).random(shape, dtype=np.float32)
     for threads in (1, 2, 3):
-        out = planes_last(cost, threads)
+        out = planes_last_copy(cost, threads)
         assert out.flags.c_contiguous and out.shape == (shape[1], shape[2], shape[0])
         np.testing.assert_array_equal(out, cost.transpose(1, 2, 0))
 

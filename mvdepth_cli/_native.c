@@ -1,0 +1,537 @@
+/* Fused CPU kernels for the classical path and the cost volume: a compiled extension, optional.
+ *
+ * Python falls back to its numpy / torch code where this module is missing (no compiler at
+ * install time); both give the same numbers to float32 rounding (tests compare them).
+ * Every function takes C-contiguous float32 buffers, checks their sizes, and releases the GIL,
+ * so that Python threads can run two calls at once (e.g. the two SGM passes).
+ *
+ * Layouts: "pixel rows" (P, E): one row of D plane costs per pixel, row-major pixels, row stride
+ * E >= D floats (an SGM total's spare columns are 0); "planes" (D, H, W).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <float.h>
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+/* one build runs the AVX-512 / AVX2 code where the CPU has it (GCC function multi-versioning) */
+#define HOT __attribute__((target_clones("arch=x86-64-v4", "avx2", "default")))
+#else
+#define HOT
+#endif
+
+static inline float min2(float a, float b) { return b < a ? b : a; }
+
+/* ---------------------------------------------------------------- SGM ---------------------- */
+
+/* One path step at one pixel: out[k] = c[k] + min(lp[k], lp[k-1] + p1, lp[k+1] + p1, m + p2) - m,
+ * with lp[-1] = lp[D] = +inf; returns min_k out[k]. lp == NULL: the path enters here, out = c. */
+static inline float sgm_step(const float *restrict c, const float *restrict lp, float m, float *restrict out,
+                             int d, float p1, float p2) {
+    float part[16];
+    for (int j = 0; j < 16; j++) part[j] = INFINITY;
+    if (lp == NULL) {
+        for (int k = 0; k < d; k++) out[k] = c[k];
+    } else {
+        const float cap = m + p2;
+        for (int k = 0; k < d; k++) {
+            float v = min2(lp[k], min2(lp[k - 1] + p1, lp[k + 1] + p1));
+            out[k] = c[k] + (min2(v, cap) - m);
+        }
+    }
+    int k = 0;
+    for (; k + 16 <= d; k += 16)
+        for (int j = 0; j < 16; j++) part[j] = min2(part[j], out[k + j]);
+    float best = INFINITY;
+    for (; k < d; k++) best = min2(best, out[k]);
+    for (int j = 0; j < 16; j++) best = min2(best, part[j]);
+    return best;
+}
+
+/* The 4 paths that a raster scan can run together, in scan order s = +1 (top-left to bottom-right)
+ * or s = -1 (reverse): bit 0 takes over from (y, x - s), bit 1 from (y - s, x - s), bit 2 from
+ * (y - s, x + s), bit 3 from (y - s, x). Their states for the previous and current image row are
+ * kept (2 x 4 x W slots of D + 2 floats: +inf, D labels, +inf), so the volume is read once and
+ * the total written once per pass. accumulate = 0: total = sum of the pass's paths; 1: total +=. */
+HOT static int sgm_pass(const float *cost, float *total, int h, int w, int d, int e, float p1, float p2,
+                        int backward, unsigned mask, int accumulate) {
+    const int slot = d + 2;
+    float *state = malloc(sizeof(float) * (size_t)2 * 4 * w * slot);
+    float *mins = malloc(sizeof(float) * (size_t)2 * 4 * w);
+    if (state == NULL || mins == NULL) {
+        free(state);
+        free(mins);
+        return -1;
+    }
+    for (size_t i = 0; i < (size_t)2 * 4 * w; i++) {
+        state[i * slot] = INFINITY;
+        state[i * slot + slot - 1] = INFINITY;
+    }
+    const int s = backward ? -1 : 1;
+#define SLOT(row, dir, x) (state + ((((size_t)(row) * 4 + (dir)) * w) + (x)) * slot + 1)
+#define MIN(row, dir, x) (mins[(((size_t)(row) * 4 + (dir)) * w) + (x)])
+    for (int i = 0; i < h; i++) {
+        const int y = backward ? h - 1 - i : i;
+        const int cur = i & 1, prv = cur ^ 1;
+        for (int j = 0; j < w; j++) {
+            const int x = backward ? w - 1 - j : j;
+            const float *c = cost + ((size_t)y * w + x) * e;
+            float *t = total + ((size_t)y * w + x) * e;
+            int fresh = !accumulate;
+            if (fresh)
+                for (int k = d; k < e; k++) t[k] = 0.0f; /* the stride's spare columns */
+            for (int dir = 0; dir < 4; dir++) {
+                if (!(mask & (1u << dir))) continue;
+                int px = x, row = prv, has = i > 0;
+                if (dir == 0) {
+                    px = x - s;
+                    row = cur;
+                    has = j > 0;
+                } else if (dir == 1) {
+                    px = x - s;
+                } else if (dir == 2) {
+                    px = x + s;
+                }
+                has = has && px >= 0 && px < w;
+                float *o = SLOT(cur, dir, x);
+                MIN(cur, dir, x) = has ? sgm_step(c, SLOT(row, dir, px), MIN(row, dir, px), o, d, p1, p2)
+                                       : sgm_step(c, NULL, 0.0f, o, d, p1, p2);
+                if (fresh) {
+                    for (int k = 0; k < d; k++) t[k] = o[k];
+                    fresh = 0;
+                } else {
+                    for (int k = 0; k < d; k++) t[k] += o[k];
+                }
+            }
+            if (fresh)
+                for (int k = 0; k < d; k++) t[k] = 0.0f;
+        }
+    }
+#undef SLOT
+#undef MIN
+    free(state);
+    free(mins);
+    return 0;
+}
+
+/* Batcher's odd-even merge sort network for n (a power of 2) values: its compare-exchanges
+ * (lo, hi) in order, written to pairs (NULL: only counted). n = 64: 543. */
+static int batcher_pairs(int n, int *pairs) {
+    int count = 0;
+    for (int p = 1; p < n; p <<= 1)
+        for (int k = p; k >= 1; k >>= 1)
+            for (int j = k % p; j + k < n; j += 2 * k)
+                for (int i = 0; i < k && i + j + k < n; i++)
+                    if ((i + j) / (2 * p) == (i + j + k) / (2 * p)) {
+                        if (pairs != NULL) {
+                            pairs[2 * count] = i + j;
+                            pairs[2 * count + 1] = i + j + k;
+                        }
+                        count++;
+                    }
+    return count;
+}
+
+/* Sort v[0..n-1][0..15] along the first index, for each of the 16 lanes (pixels) at once:
+ * every compare-exchange is a min and a max over 16 lanes; branch-free. */
+static inline void sort_lanes16(float (*v)[16], const int *pairs, int count) {
+    for (int c = 0; c < count; c++) {
+        float *lo = v[pairs[2 * c]], *hi = v[pairs[2 * c + 1]];
+        float a[16], b[16];
+        for (int lane = 0; lane < 16; lane++) {
+            a[lane] = min2(lo[lane], hi[lane]);
+            b[lane] = hi[lane] < lo[lane] ? lo[lane] : hi[lane];
+        }
+        memcpy(lo, a, sizeof a);
+        memcpy(hi, b, sizeof b);
+    }
+}
+
+/* Planes (D, H, W) rows y0..y1-1 -> pixel rows (P, E) (columns D..E-1 set to +inf), and, where
+ * spreads is not NULL, per pixel spread = median over planes - min over planes (the median of an
+ * even count: the mean of the two middle values), as float32. v: scratch of n x 16 floats, n the
+ * power of 2 >= D. */
+HOT static void pixel_rows_spreads(const float *planes, float *rows, float *spreads, int d, int h, int w, int e,
+                                   int y0, int y1, float (*v)[16], int n, const int *pairs,
+                                   int count) {
+    const size_t plane = (size_t)h * w;
+    for (int y = y0; y < y1; y++) {
+        for (int k = 0; k < d; k++) {
+            const float *src = planes + k * plane + (size_t)y * w;
+            for (int x = 0; x < w; x++) rows[((size_t)y * w + x) * e + k] = src[x];
+        }
+        for (int x = 0; x < w; x++)
+            for (int k = d; k < e; k++) rows[((size_t)y * w + x) * e + k] = INFINITY;
+        if (spreads == NULL) continue;
+        for (int x0 = 0; x0 < w; x0 += 16) {
+            const int lanes = w - x0 < 16 ? w - x0 : 16;
+            for (int k = 0; k < n; k++)
+                for (int lane = 0; lane < 16; lane++)
+                    v[k][lane] = k < d && lane < lanes ? planes[k * plane + (size_t)y * w + x0 + lane] : INFINITY;
+            sort_lanes16(v, pairs, count);
+            for (int lane = 0; lane < lanes; lane++)
+                spreads[(size_t)y * w + x0 + lane] = 0.5f * (v[(d - 1) / 2][lane] + v[d / 2][lane]) - v[0][lane];
+        }
+    }
+}
+
+/* Per pixel p0..p1-1: cheapest label of a (+ b) and its parabola vertex, as in
+ * classical._refine_minimum: the first minimum; the vertex offset (c_lo - c_hi) / (2 curvature) in
+ * float64, clipped to +-0.5, only for inner labels with curvature > 0. pos[p] = label + offset. */
+HOT static void select_minimum(const float *a, const float *b, double *pos, int d, int e, size_t p0, size_t p1) {
+    float sum[1024];
+    for (size_t p = p0; p < p1; p++) {
+        const float *ra = a + p * e;
+        const float *rb = b ? b + p * e : NULL;
+        const float *r = ra;
+        if (rb != NULL) {
+            for (int k = 0; k < d; k++) sum[k] = ra[k] + rb[k];
+            r = sum;
+        }
+        int best = 0;
+        for (int k = 1; k < d; k++)
+            if (r[k] < r[best]) best = k;
+        double offset = 0.0;
+        if (best > 0 && best < d - 1) {
+            const double lo = r[best - 1], mid = r[best], hi = r[best + 1];
+            const double curvature = lo - 2.0 * mid + hi;
+            if (curvature > 0) {
+                offset = (lo - hi) / (2.0 * curvature);
+                offset = offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
+            }
+        }
+        pos[p] = best + offset;
+    }
+}
+
+/* ---------------------------------------------------------------- cost volume -------------- */
+
+/* |bilinear sample - ref| summed over the channels of 4-channel pixels (the 4th is 0 in both):
+ * p, q: the top-left and bottom-left taps (the right taps follow them), r: the reference pixel. */
+#if defined(__SSE2__)
+#include <emmintrin.h>
+static inline float sample_absdiff(const float *p, const float *q, const float *r, float fu, float fv) {
+    const __m128 p0 = _mm_loadu_ps(p), p1 = _mm_loadu_ps(p + 4), q0 = _mm_loadu_ps(q), q1 = _mm_loadu_ps(q + 4);
+    const __m128 vu = _mm_set1_ps(fu), vv = _mm_set1_ps(fv);
+    const __m128 top = _mm_add_ps(p0, _mm_mul_ps(vu, _mm_sub_ps(p1, p0)));
+    const __m128 bottom = _mm_add_ps(q0, _mm_mul_ps(vu, _mm_sub_ps(q1, q0)));
+    const __m128 s = _mm_add_ps(top, _mm_mul_ps(vv, _mm_sub_ps(bottom, top)));
+    __m128 d = _mm_andnot_ps(_mm_set1_ps(-0.0f), _mm_sub_ps(s, _mm_loadu_ps(r)));
+    d = _mm_add_ps(d, _mm_movehl_ps(d, d));
+    d = _mm_add_ss(d, _mm_shuffle_ps(d, d, 1));
+    return _mm_cvtss_f32(d);
+}
+#else
+static inline float sample_absdiff(const float *p, const float *q, const float *r, float fu, float fv) {
+    float sum = 0.0f;
+    for (int c = 0; c < 3; c++) {
+        const float top = p[c] + fu * (p[c + 4] - p[c]);
+        const float bottom = q[c] + fu * (q[c + 4] - q[c]);
+        sum += fabsf(top + fv * (bottom - top) - r[c]);
+    }
+    return sum;
+}
+#endif
+
+/* acc[x] += sample_absdiff(...) along a row of samples: taps at img + offset[x] (and a padded
+ * image row below), fractions frac_u, frac_v, reference pixels rrow (4 floats each). */
+static void sample_row(const float *img, const int *offset, const float *frac_u, const float *frac_v,
+                       const float *rrow, float *acc, int w, int row_floats) {
+    for (int x = 0; x < w; x++) {
+        const float *p = img + offset[x];
+        acc[x] += sample_absdiff(p, p + row_floats, rrow + 4 * x, frac_u[x], frac_v[x]);
+    }
+}
+
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define HAVE_AVX2_PATH 1
+#define AVX2 __attribute__((target("avx2,fma")))
+/* |bilinear sample - ref| per channel with AVX2 + FMA: a pixel pair (left and right tap) is one
+ * 256-bit load, so a sample is two loads, an 8-wide lerp between the rows, a 4-wide one between
+ * the columns. */
+AVX2 static inline __m128 absdiff_avx2(const float *p, int row_floats, const float *r, float fu, float fv) {
+    const __m256 top = _mm256_loadu_ps(p), bottom = _mm256_loadu_ps(p + row_floats);
+    const __m256 col = _mm256_fmadd_ps(_mm256_set1_ps(fv), _mm256_sub_ps(bottom, top), top);
+    const __m128 left = _mm256_castps256_ps128(col), right = _mm256_extractf128_ps(col, 1);
+    const __m128 s = _mm_fmadd_ps(_mm_set1_ps(fu), _mm_sub_ps(right, left), left);
+    return _mm_andnot_ps(_mm_set1_ps(-0.0f), _mm_sub_ps(s, _mm_loadu_ps(r)));
+}
+
+/* `sample_row` by `absdiff_avx2`, the channel sums of 4 samples at once. */
+AVX2 static void sample_row_avx2(const float *img, const int *offset, const float *frac_u, const float *frac_v,
+                                 const float *rrow, float *acc, int w, int row_floats) {
+    int x = 0;
+    for (; x + 4 <= w; x += 4) {
+        __m128 d[4];
+        for (int j = 0; j < 4; j++)
+            d[j] = absdiff_avx2(img + offset[x + j], row_floats, rrow + 4 * (x + j), frac_u[x + j], frac_v[x + j]);
+        const __m128 sums = _mm_hadd_ps(_mm_hadd_ps(d[0], d[1]), _mm_hadd_ps(d[2], d[3]));
+        _mm_storeu_ps(acc + x, _mm_add_ps(_mm_loadu_ps(acc + x), sums));
+    }
+    for (; x < w; x++) {
+        __m128 d = absdiff_avx2(img + offset[x], row_floats, rrow + 4 * x, frac_u[x], frac_v[x]);
+        d = _mm_add_ps(d, _mm_movehl_ps(d, d));
+        d = _mm_add_ss(d, _mm_shuffle_ps(d, d, 1));
+        acc[x] += _mm_cvtss_f32(d);
+    }
+}
+#endif
+
+/* Where the reference pixels (x, y), x < w, of a row fall in a measurement image (H: 3 x 3,
+ * reference pixel -> measurement pixel): the offset of the top-left tap in the padded 4-channel
+ * image (rows of row_floats) and the fractions towards the next column and row. float64 as in the
+ * torch path (a float32 position is ~3e-5 pixel off at x = 300). */
+HOT static void positions(const double *H, int y, int w, int h, int row_floats, int *restrict offset,
+                          float *restrict frac_u, float *restrict frac_v) {
+    const double h0 = H[0], h3 = H[3], h6 = H[6];
+    const double bx = H[1] * y + H[2], by = H[4] * y + H[5], bz = H[7] * y + H[8]; /* affine along the row */
+    const double u_max = w + 1.0, v_max = h + 1.0;
+    for (int x = 0; x < w; x++) {
+        const double iz = 1.0 / (h6 * x + bz);
+        double u = (h0 * x + bx) * iz + 1.0, v = (h3 * x + by) * iz + 1.0;
+        /* padded coordinates clamped to [0, W + 1] x [0, H + 1] (NaN, at the horizon: 0): beyond
+         * that both taps along the axis read the zero border anyway */
+        u = u > 0.0 ? u : 0.0;
+        v = v > 0.0 ? v : 0.0;
+        u = u < u_max ? u : u_max;
+        v = v < v_max ? v : v_max;
+        const int iu = (int)u, iv = (int)v; /* u, v >= 0: truncation is floor */
+        offset[x] = iv * row_floats + iu * 4;
+        frac_u[x] = (float)(u - iu);
+        frac_v[x] = (float)(v - iv);
+    }
+}
+
+/* The cost volume of reference rows y0..y1-1: for every frame m and plane d, sample the
+ * measurement image at H_md (u, v, 1) bilinearly, |sample - ref| summed over the 3 channels,
+ * frames averaged. ref: H x W x 4 float32 (channel 3 zero); meas[m]: (H + 3) x (W + 3) x 4 float32, the
+ * image with channel 3 and a border of zeros, 1 pixel before and 2 after (so that taps outside it
+ * read 0 without a branch); homs (M, D, 3, 3) float64
+ * reference pixel -> measurement pixel. Output planes (D, H, W) or, planes_last, (H, W, D).
+ * Scratch: acc_dw W floats (planes_last: D x W), offset, frac_u, frac_v W each. */
+HOT static void cost_rows(const float *ref, const float *const *meas, const double *homs, int n_meas, int n_planes,
+                          int h, int w, int y0, int y1, int planes_last, float *out, float *acc_dw, int *offset,
+                          float *frac_u, float *frac_v) {
+    const float scale = 1.0f / (float)n_meas;
+    const int row_floats = (w + 3) * 4; /* a padded image row */
+#ifdef HAVE_AVX2_PATH
+    const int avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#endif
+    for (int y = y0; y < y1; y++) {
+        const float *rrow = ref + (size_t)y * w * 4;
+        for (int dd = 0; dd < n_planes; dd++) {
+            float *acc = planes_last ? acc_dw + (size_t)dd * w : acc_dw;
+            for (int x = 0; x < w; x++) acc[x] = 0.0f;
+            for (int m = 0; m < n_meas; m++) {
+                positions(homs + ((size_t)m * n_planes + dd) * 9, y, w, h, row_floats, offset, frac_u, frac_v);
+#ifdef HAVE_AVX2_PATH
+                if (avx2)
+                    sample_row_avx2(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
+                else
+#endif
+                    sample_row(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
+            }
+            if (!planes_last) {
+                float *o = out + ((size_t)dd * h + y) * w;
+                for (int x = 0; x < w; x++) o[x] = acc[x] * scale;
+            }
+        }
+        if (planes_last) { /* the row's D x W costs, transposed 16 pixels at a time (stays in L1) */
+            float *o = out + (size_t)y * w * n_planes;
+            for (int x0 = 0; x0 < w; x0 += 16) {
+                const int n = w - x0 < 16 ? w - x0 : 16;
+                for (int dd = 0; dd < n_planes; dd++) {
+                    const float *a = acc_dw + (size_t)dd * w + x0;
+                    for (int j = 0; j < n; j++) o[(size_t)(x0 + j) * n_planes + dd] = a[j] * scale;
+                }
+            }
+        }
+    }
+}
+
+/* ---------------------------------------------------------------- Python glue -------------- */
+
+static int check_len(const Py_buffer *buf, size_t floats, size_t item, const char *name) {
+    if ((size_t)buf->len < floats * item) {
+        PyErr_Format(PyExc_ValueError, "%s: buffer of %zd bytes, need %zu", name, buf->len, floats * item);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *py_sgm_pass(PyObject *self, PyObject *args) {
+    Py_buffer cost, total;
+    int h, w, d, e, backward, accumulate;
+    unsigned int mask;
+    float p1, p2;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*w*iiiiffpIp", &cost, &total, &h, &w, &d, &e, &p1, &p2, &backward, &mask,
+                          &accumulate))
+        return NULL;
+    int rc = 0;
+    if (h < 1 || w < 1 || d < 1 || e < d) {
+        PyErr_SetString(PyExc_ValueError, "sgm_pass: bad sizes");
+        rc = -2;
+    } else if (check_len(&cost, (size_t)h * w * e, 4, "cost") || check_len(&total, (size_t)h * w * e, 4, "total")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        rc = sgm_pass(cost.buf, total.buf, h, w, d, e, p1, p2, backward, mask & 15u, accumulate);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&cost);
+    PyBuffer_Release(&total);
+    if (rc == -1) return PyErr_NoMemory();
+    if (rc) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_pixel_rows(PyObject *self, PyObject *args) {
+    Py_buffer planes, rows, spreads;
+    int d, h, w, e, y0, y1, with_spreads;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*w*w*iiiiiip", &planes, &rows, &spreads, &d, &h, &w, &e, &y0, &y1, &with_spreads))
+        return NULL;
+    int rc = 0, n = 1;
+    float(*v)[16] = NULL;
+    int *pairs = NULL;
+    while (n < d) n <<= 1;
+    if (d < 1 || h < 1 || w < 1 || e < d || y0 < 0 || y1 > h || y0 > y1) {
+        PyErr_SetString(PyExc_ValueError, "pixel_rows: bad sizes");
+        rc = -2;
+    } else if (check_len(&planes, (size_t)d * h * w, 4, "planes") || check_len(&rows, (size_t)h * w * e, 4, "rows") ||
+               (with_spreads && check_len(&spreads, (size_t)h * w, 4, "spreads"))) {
+        rc = -2;
+    } else if ((v = malloc(sizeof(float) * 16 * n)) == NULL ||
+               (pairs = malloc(sizeof(int) * 2 * (size_t)batcher_pairs(n, NULL))) == NULL) {
+        rc = -1;
+    } else {
+        const int count = batcher_pairs(n, pairs);
+        Py_BEGIN_ALLOW_THREADS
+        pixel_rows_spreads(planes.buf, rows.buf, with_spreads ? spreads.buf : NULL, d, h, w, e, y0, y1, v, n, pairs,
+                           count);
+        Py_END_ALLOW_THREADS
+    }
+    free(v);
+    free(pairs);
+    PyBuffer_Release(&planes);
+    PyBuffer_Release(&rows);
+    PyBuffer_Release(&spreads);
+    if (rc == -1) return PyErr_NoMemory();
+    if (rc) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_select_minimum(PyObject *self, PyObject *args) {
+    Py_buffer a, b, pos;
+    Py_ssize_t p0, p1;
+    int d, e, with_b;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*w*iinnp", &a, &b, &pos, &d, &e, &p0, &p1, &with_b)) return NULL;
+    int rc = 0;
+    if (d < 1 || d > 1024 || e < d || p0 < 0 || p1 < p0) {
+        PyErr_SetString(PyExc_ValueError, "select_minimum: bad sizes (at most 1024 labels)");
+        rc = -2;
+    } else if (check_len(&a, (size_t)p1 * e, 4, "a") || (with_b && check_len(&b, (size_t)p1 * e, 4, "b")) ||
+               check_len(&pos, (size_t)p1, 8, "pos")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        select_minimum(a.buf, with_b ? b.buf : NULL, pos.buf, d, e, (size_t)p0, (size_t)p1);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&a);
+    PyBuffer_Release(&b);
+    PyBuffer_Release(&pos);
+    if (rc) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_cost_rows(PyObject *self, PyObject *args) {
+    Py_buffer ref, homs, out;
+    PyObject *meas_seq;
+    int n_planes, h, w, y0, y1, planes_last;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*Oy*w*iiiiip", &ref, &meas_seq, &homs, &out, &n_planes, &h, &w, &y0, &y1,
+                          &planes_last))
+        return NULL;
+    int rc = 0;
+    Py_ssize_t n_meas = 0;
+    Py_buffer *bufs = NULL;
+    const float **ptrs = NULL;
+    float *acc = NULL;
+    Py_ssize_t got = 0;
+    PyObject *fast = PySequence_Fast(meas_seq, "meas must be a sequence of buffers");
+    if (fast == NULL) {
+        rc = -2;
+        goto done;
+    }
+    n_meas = PySequence_Fast_GET_SIZE(fast);
+    if (n_meas < 1 || n_planes < 1 || h < 1 || w < 1 || y0 < 0 || y1 > h || y0 > y1) {
+        PyErr_SetString(PyExc_ValueError, "cost_rows: bad sizes");
+        rc = -2;
+        goto done;
+    }
+    if (check_len(&ref, (size_t)h * w * 4, 4, "ref") || check_len(&homs, (size_t)n_meas * n_planes * 9, 8, "homs") ||
+        check_len(&out, (size_t)n_planes * h * w, 4, "out")) {
+        rc = -2;
+        goto done;
+    }
+    bufs = calloc((size_t)n_meas, sizeof(Py_buffer));
+    ptrs = calloc((size_t)n_meas, sizeof(float *));
+    const size_t acc_floats = (size_t)w * (planes_last ? n_planes : 1);
+    acc = malloc(sizeof(float) * (acc_floats + 3 * (size_t)w));
+    if (bufs == NULL || ptrs == NULL || acc == NULL) {
+        rc = -1;
+        goto done;
+    }
+    for (; got < n_meas; got++) {
+        if (PyObject_GetBuffer(PySequence_Fast_GET_ITEM(fast, got), &bufs[got], PyBUF_C_CONTIGUOUS) < 0) {
+            rc = -2;
+            goto done;
+        }
+        if (check_len(&bufs[got], (size_t)(h + 3) * (w + 3) * 4, 4, "meas")) {
+            got++;
+            rc = -2;
+            goto done;
+        }
+        ptrs[got] = bufs[got].buf;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    cost_rows(ref.buf, ptrs, homs.buf, (int)n_meas, n_planes, h, w, y0, y1, planes_last, out.buf, acc,
+              (int *)(acc + acc_floats), acc + acc_floats + w, acc + acc_floats + 2 * w);
+    Py_END_ALLOW_THREADS
+done:
+    for (Py_ssize_t i = 0; i < got; i++) PyBuffer_Release(&bufs[i]);
+    free(bufs);
+    free(ptrs);
+    free(acc);
+    Py_XDECREF(fast);
+    PyBuffer_Release(&ref);
+    PyBuffer_Release(&homs);
+    PyBuffer_Release(&out);
+    if (rc == -1) return PyErr_NoMemory();
+    if (rc) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"sgm_pass", py_sgm_pass, METH_VARARGS,
+     "sgm_pass(cost, total, h, w, d, e, p1, p2, backward, mask, accumulate): one raster pass of up to 4 SGM paths"},
+    {"pixel_rows", py_pixel_rows, METH_VARARGS,
+     "pixel_rows(planes, rows, spreads, d, h, w, e, y0, y1, with_spreads): (D,H,W) -> (P,E) rows, + spreads"},
+    {"select_minimum", py_select_minimum, METH_VARARGS,
+     "select_minimum(a, b, pos, d, e, p0, p1, with_b): argmin of a (+ b) per row with parabola offset"},
+    {"cost_rows", py_cost_rows, METH_VARARGS,
+     "cost_rows(ref, padded_meas, homs, out, d, h, w, y0, y1, planes_last): plane-sweep cost of rows y0..y1-1"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_native", "mvdepth's fused CPU kernels", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__native(void) { return PyModule_Create(&module); }
