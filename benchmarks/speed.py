@@ -117,7 +117,8 @@ def write_sequence(folder: Path, canvas: np.ndarray, n_frames: int) -> Path:
 
 
 def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
-    """The bare cost volume (64 planes, 2 frames): OpenCV path on CPU, torch path on CUDA."""
+    """The bare cost volume (64 planes, 2 frames): `cost_volume_fast` on CPU (the compiled kernel
+    where it was built, else OpenCV warps), torch path on CUDA."""
     ref_n = normalize_image(scene["ref"])
     meas_n = [normalize_image(m) for m in scene["meas"]]
     inv_depths = inverse_depth_planes(N_PLANES)
@@ -217,8 +218,17 @@ def main() -> None:
     ref_T, meas_T = camera(2), [camera(0), camera(4)]
     scene = {"ref": view(canvas, ref_T), "meas": [view(canvas, T) for T in meas_T], "ref_T": ref_T, "meas_T": meas_T}
     res["cost_volume_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
-    print(f"cost volume ({'torch' if cuda else 'OpenCV'}, {N_PLANES} planes, 2 frames, {W}x{H}): "
-          f"{res['cost_volume_ms']:.1f} ms (target <= 20 ms)")
+    path = "torch" if cuda else "compiled kernel" if native.kernels() is not None else "OpenCV"
+    res["cost_volume_path"] = path
+    print(f"cost volume ({path}, {N_PLANES} planes, 2 frames, {W}x{H}): {res['cost_volume_ms']:.1f} ms (target <= 20 ms)")
+    if path == "compiled kernel":  # the fallback, in the same run
+        before = native.use_native(False)
+        try:
+            res["cost_volume_opencv_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
+        finally:
+            native.use_native(before)
+        print(f"  OpenCV warps (the fallback): {res['cost_volume_opencv_ms']:.1f} ms "
+              f"({res['cost_volume_opencv_ms'] / res['cost_volume_ms']:.2f}x the kernel's time)")
 
     with tempfile.TemporaryDirectory(prefix="mvdepth-speed-") as tmp_dir:
         tmp = Path(tmp_dir)

@@ -350,6 +350,10 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
     p1, p2 = p1_factor * spread, p2_factor * spread
     if kernels is not None:
         totals = _sweep_native(cost_pe, h, w, p1, p2, directions, min(_workers(threads), 2))
+        if d > 1024:  # beyond the kernel's stack buffer: numpy's argmin and parabola
+            total = totals[0] if len(totals) == 1 else np.add(totals[0], totals[1], out=totals[0])
+            total[:, d] = np.inf
+            return _refine_minimum(total, np.argmin(total, axis=1)[:, None], d, inv_depths_d, axis=1).reshape(h, w)
         second = totals[-1]  # ignored where there is one
         position = np.empty(h * w, np.float64)
         edges = np.linspace(0, h * w, _workers(threads) + 1).round().astype(int)

@@ -108,7 +108,7 @@ def cost_volume_fast(
                              f"{'as (H, W, D)' if planes_last else ''}, got {out_dhw.dtype} {out_dhw.shape}")
     workers = max(1, min(cv2.getNumThreads() if threads is None else int(threads), n_planes))
     kernels = native.kernels()
-    if kernels is not None:
+    if kernels is not None and (h + 3) * (w + 3) * 4 < 2**31:  # the kernel's tap offsets are 32-bit
         _cost_native(kernels, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
     elif planes_last:
         cost[...] = planes_last_copy(_cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33,

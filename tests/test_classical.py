@@ -23,9 +23,10 @@ def backend(request: pytest.FixtureRequest) -> str:
     native.use_native(before)
 
 
-@pytest.mark.parametrize("shape", [(64, 23, 37), (13, 9, 21), (5, 4, 17), (1, 3, 3)])
+@pytest.mark.parametrize("shape", [(64, 23, 37), (13, 9, 21), (5, 4, 17), (1, 3, 3), (1030, 3, 4)])
 def test_compiled_and_torch_sweeps_agree(backend: str, shape: tuple[int, int, int]) -> None:
-    # plane counts that are not a power of 2 pad the median's sorting network; widths not a multiple of 16
+    # plane counts that are not a power of 2 pad the median's sorting network; widths not a multiple of 16;
+    # more than 1024 planes take numpy's argmin
     if backend != "native":
         pytest.skip("compares the compiled kernels with the torch code")
     cost = np.random.default_rng(sum(shape)).uniform(0.0, 3.0, shape).astype(np.float32)
