@@ -5,6 +5,11 @@ Every function takes the cost volume `cost_dhw` float32 (D, H, W), lower = bette
 far, and the planes' inverse depths `inv_depths_d` (1/m, `geometry.inverse_depth_planes`), and
 returns inverse depth (H, W) float32 in 1/m. Planes uniform in inverse depth make neighbouring
 labels neighbouring inverse depths, which is what the SGM penalties P1 / P2 assume.
+
+SGM runs on the compiled kernels (`native`) where they were built: two raster passes of 4 paths
+each (forward and backward, on two threads), reading the volume and writing the total once per
+pass. Without them `_sweep` advances all paths at once in torch ops; the numbers agree to float32
+rounding (tests compare both with a per-pixel loop).
 """
 from __future__ import annotations
 
