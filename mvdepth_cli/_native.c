@@ -2,8 +2,9 @@
  *
  * Python falls back to its numpy / torch code where this module is missing (no compiler at
  * install time); both give the same numbers to float32 rounding (tests compare them).
- * Every function takes C-contiguous float32 buffers, checks their sizes, and releases the GIL,
- * so that Python threads can run two calls at once (e.g. the two SGM passes).
+ * Every function takes C-contiguous buffers (float32; homographies float64), checks their sizes,
+ * and releases the GIL, so that Python threads can run several calls at once (the two SGM passes,
+ * row blocks of the cost volume).
  *
  * Layouts: "pixel rows" (P, E): one row of D plane costs per pixel, row-major pixels, row stride
  * E >= D floats (an SGM total's spare columns are 0); "planes" (D, H, W).
@@ -11,7 +12,6 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
-#include <float.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>

@@ -127,9 +127,7 @@ def _schedule(h: int, w: int, directions: Sequence[tuple[int, int]]) -> tuple[to
     still running at any step are a prefix.
     """
     by_line: dict[tuple[int, int], list[int]] = {}
-    for dy, dx in directions:
-        if (dy, dx) == (0, 0) or max(abs(dy), abs(dx)) != 1:
-            raise ValueError(f"path direction must be one of the 8 neighbours, got {(dy, dx)}")
+    for dy, dx in directions:  # checked by `_directions`
         by_line.setdefault((0, dx) if dx else (dy, 0), []).append(dy)
     prevs, lines, base = [], [], 0
     for (line_dy, line_dx), dys in sorted(by_line.items(), key=lambda item: -(w if item[0][1] else h)):

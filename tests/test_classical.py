@@ -252,3 +252,10 @@ def test_bad_arguments_raise() -> None:
     cost[0, 0, 0] = np.nan
     with pytest.raises(ValueError):
         classical.sgm_inverse_depth(cost, np.arange(8.0))
+
+
+def test_a_direction_given_twice_counts_twice(small_volume: np.ndarray) -> None:
+    once = classical.sgm_aggregate(small_volume, 0.7, 2.5, directions=[(1, -1)])
+    twice = classical.sgm_aggregate(small_volume, 0.7, 2.5, directions=[(1, -1), (0, 1), (1, -1)])
+    np.testing.assert_allclose(twice, 2 * once + classical.sgm_aggregate(small_volume, 0.7, 2.5, directions=[(0, 1)]),
+                               rtol=1e-6, atol=1e-5)
