@@ -6,7 +6,7 @@ import warnings
 
 import click
 
-from . import __version__
+from . import __version__, native
 from .errors import MvdepthError
 
 
@@ -42,7 +42,8 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="mvdepth")
+@click.version_option(__version__, prog_name="mvdepth",
+                      message=f"%(prog)s %(version)s (compiled kernels: {native.status()})")
 @click.option("--debug", is_flag=True, help="Show the full Python traceback on errors.")
 @click.pass_context
 def cli(ctx: click.Context, debug: bool) -> None:

@@ -31,6 +31,16 @@ def available() -> bool:
     return _module is not None
 
 
+def status() -> str:
+    """For users: 'on', 'not built' (no compiler at install time), or 'off' (and why)."""
+    if _module is None:
+        return "not built"
+    if _enabled:
+        return "on"
+    env = os.environ.get("MVDEPTH_NATIVE")
+    return f"off (MVDEPTH_NATIVE={env})" if env is not None else "off"
+
+
 def use_native(enabled: bool) -> bool:
     """Turn the compiled kernels on or off for this process; returns the previous setting."""
     global _enabled

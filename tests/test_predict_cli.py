@@ -144,3 +144,22 @@ def test_bad_input_one_line_error_and_nothing_written(scene_paths, tmp_path, kin
     result = CliRunner().invoke(cli, _args(scene_paths, out, "--weights", str(weights)))
     _assert_one_line_error(result, named)
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_version_says_whether_the_compiled_kernels_run(monkeypatch):
+    from mvdepth_cli import __version__, native
+
+    result = CliRunner().invoke(cli, ["--version"])
+    assert result.exit_code == 0
+    assert result.output.strip() == f"mvdepth {__version__} (compiled kernels: {native.status()})"
+    if not native.available():
+        assert native.status() == "not built"
+        return
+    before = native.use_native(True)
+    try:
+        assert native.status() == "on"
+        native.use_native(False)
+        monkeypatch.setenv("MVDEPTH_NATIVE", "0")
+        assert native.status() == "off (MVDEPTH_NATIVE=0)" and native.kernels() is None
+    finally:
+        native.use_native(before)
