@@ -363,6 +363,13 @@ static int check_len(const Py_buffer *buf, size_t floats, size_t item, const cha
     return 0;
 }
 
+/* A glue function's return: None (rc 0), MemoryError (rc -1), or the error already set (rc -2). */
+static PyObject *result(int rc) {
+    if (rc == -1) return PyErr_NoMemory();
+    if (rc) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyObject *py_sgm_pass(PyObject *self, PyObject *args) {
     Py_buffer cost, total;
     int h, w, d, e, backward, accumulate;
@@ -385,9 +392,7 @@ static PyObject *py_sgm_pass(PyObject *self, PyObject *args) {
     }
     PyBuffer_Release(&cost);
     PyBuffer_Release(&total);
-    if (rc == -1) return PyErr_NoMemory();
-    if (rc) return NULL;
-    Py_RETURN_NONE;
+    return result(rc);
 }
 
 static PyObject *py_pixel_rows(PyObject *self, PyObject *args) {
@@ -421,9 +426,7 @@ static PyObject *py_pixel_rows(PyObject *self, PyObject *args) {
     PyBuffer_Release(&planes);
     PyBuffer_Release(&rows);
     PyBuffer_Release(&spreads);
-    if (rc == -1) return PyErr_NoMemory();
-    if (rc) return NULL;
-    Py_RETURN_NONE;
+    return result(rc);
 }
 
 static PyObject *py_select_minimum(PyObject *self, PyObject *args) {
@@ -447,8 +450,7 @@ static PyObject *py_select_minimum(PyObject *self, PyObject *args) {
     PyBuffer_Release(&a);
     PyBuffer_Release(&b);
     PyBuffer_Release(&pos);
-    if (rc) return NULL;
-    Py_RETURN_NONE;
+    return result(rc);
 }
 
 static PyObject *py_cost_rows(PyObject *self, PyObject *args) {
@@ -514,9 +516,7 @@ done:
     PyBuffer_Release(&ref);
     PyBuffer_Release(&homs);
     PyBuffer_Release(&out);
-    if (rc == -1) return PyErr_NoMemory();
-    if (rc) return NULL;
-    Py_RETURN_NONE;
+    return result(rc);
 }
 
 static PyMethodDef methods[] = {
