@@ -222,11 +222,8 @@ def main() -> None:
     res["cost_volume_path"] = path
     print(f"cost volume ({path}, {N_PLANES} planes, 2 frames, {W}x{H}): {res['cost_volume_ms']:.1f} ms (target <= 20 ms)")
     if path == "compiled kernel":  # the fallback, in the same run
-        before = native.use_native(False)
-        try:
+        with native.using(False):
             res["cost_volume_opencv_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
-        finally:
-            native.use_native(before)
         print(f"  OpenCV warps (the fallback): {res['cost_volume_opencv_ms']:.1f} ms "
               f"({res['cost_volume_opencv_ms'] / res['cost_volume_ms']:.2f}x the kernel's time)")
 
@@ -293,11 +290,8 @@ def main() -> None:
     res["sgm_ms_threads"] = {t: median_ms(lambda: sgm_inverse_depth(cost, inv_depths, threads=t),
                                           max(1, args.reps // 2), 1) for t in sorted({1, threads})}
     res["sgm_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 2), 1)  # default
-    before = native.use_native(False)
-    try:  # the numpy / torch code that runs where the kernels were not built (one thread, its default)
+    with native.using(False):  # the numpy / torch code that runs where the kernels were not built (one thread)
         res["sgm_torch_ms"] = median_ms(lambda: sgm_inverse_depth(cost, inv_depths), max(1, args.reps // 4), 1)
-    finally:
-        native.use_native(before)
     res["planesweep_ms"] = median_ms(lambda: planesweep_inverse_depth(cost, inv_depths), args.reps, 1)
     print(f"SGM per {W}x{H}x{N_PLANES} volume ({'compiled kernels' if res['sgm_native'] else 'torch code'}): "
           + ", ".join(f"{t} thread{'s' * (t > 1)} {v:.0f} ms" for t, v in res["sgm_ms_threads"].items())

@@ -246,9 +246,8 @@ def _native_rows(cost_dhw: np.ndarray, workers: int, spreads: bool) -> tuple[np.
     d, h, w = cost_dhw.shape
     rows_pe = np.empty((h * w, d + 1), np.float32)
     spreads_p = np.empty(h * w, np.float32) if spreads else np.empty(1, np.float32)
-    edges = np.linspace(0, h, min(workers, h) + 1).round().astype(int)
-    native.run_parallel([partial(kernels.pixel_rows, cost_dhw, rows_pe, spreads_p, d, h, w, d + 1, int(y0), int(y1),
-                                 spreads) for y0, y1 in zip(edges[:-1], edges[1:])])
+    native.run_parallel([partial(kernels.pixel_rows, cost_dhw, rows_pe, spreads_p, d, h, w, d + 1, y0, y1, spreads)
+                         for y0, y1 in native.spans(h, workers)])
     return rows_pe, spreads_p if spreads else None
 
 
@@ -359,9 +358,8 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
             return _refine_minimum(total, np.argmin(total, axis=1)[:, None], d, inv_depths_d, axis=1).reshape(h, w)
         second = totals[-1]  # ignored where there is one
         position = np.empty(h * w, np.float64)
-        edges = np.linspace(0, h * w, _workers(threads) + 1).round().astype(int)
-        native.run_parallel([partial(kernels.select_minimum, totals[0], second, position, d, d + 1, int(first),
-                                     int(stop), len(totals) > 1) for first, stop in zip(edges[:-1], edges[1:])])
+        native.run_parallel([partial(kernels.select_minimum, totals[0], second, position, d, d + 1, first, stop,
+                                     len(totals) > 1) for first, stop in native.spans(h * w, _workers(threads))])
         return _label_to_inv_depth(position, inv_depths_d).reshape(h, w)
     with _torch_threads(1 if threads is None else threads):
         total = _sweep(cost_pe, h, w, p1, p2, directions).numpy()

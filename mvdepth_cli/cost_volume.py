@@ -21,7 +21,6 @@ import torch
 import torch.nn.functional as F
 
 from . import native
-from .native import run_parallel
 
 IMAGE_MEAN = 81.0
 IMAGE_STD = 35.0
@@ -83,7 +82,7 @@ def cost_volume_fast(
     planes_last: bool = False,
 ) -> np.ndarray:
     """Cost volume (D, H, W) float32 for inference: the compiled kernel (`native`) where it was
-    built, else OpenCV warps (the same numbers to ~1e-4: sample positions in float32).
+    built, else OpenCV warps (the same numbers to float32 rounding: both sample at float64 positions).
 
     ref_hw3, meas_list_hw3[m]: normalised float32 H x W x 3 (all the same size);
     homs_list_d33[m]: (D, 3, 3) reference-pixel -> measurement-pixel homographies of frame m;
@@ -134,9 +133,8 @@ def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequen
         padded.append(meas4)
     homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33]))
     n_planes = homs.shape[1]
-    edges = np.linspace(0, h, min(workers, h) + 1).round().astype(int)
-    run_parallel([partial(kernels.cost_rows, ref4, padded, homs, cost, n_planes, h, w, int(y0), int(y1), planes_last)
-                  for y0, y1 in zip(edges[:-1], edges[1:])])
+    native.run_parallel([partial(kernels.cost_rows, ref4, padded, homs, cost, n_planes, h, w, y0, y1, planes_last)
+                         for y0, y1 in native.spans(h, workers)])
 
 
 def _cost_opencv(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_list_d33: Sequence[np.ndarray],
@@ -150,8 +148,8 @@ def _cost_opencv(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_
         cv_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)
         try:
-            run_parallel([partial(_sweep_planes, range(k, n_planes, workers), ref_hw3, meas_list_hw3, homs_list_d33,
-                                  cost_dhw) for k in range(workers)])
+            native.run_parallel([partial(_sweep_planes, range(k, n_planes, workers), ref_hw3, meas_list_hw3,
+                                         homs_list_d33, cost_dhw) for k in range(workers)])
         finally:
             cv2.setNumThreads(cv_threads)
     return cost_dhw
@@ -205,12 +203,10 @@ def planes_last_copy(cost_dhw: np.ndarray, threads: int | None = None) -> np.nda
     cost_dhw = np.ascontiguousarray(cost_dhw, dtype=np.float32)
     out_hwd = np.empty((h, w, d), np.float32)
     out_nd = out_hwd.reshape(h * w, d)
-    workers = max(1, min(cv2.getNumThreads() if threads is None else int(threads), h))
-    edges = np.linspace(0, h, workers + 1).round().astype(int)
+    workers = cv2.getNumThreads() if threads is None else int(threads)
 
-    def rows(k: int) -> None:
-        r0, r1 = edges[k], edges[k + 1]
+    def rows(r0: int, r1: int) -> None:
         cv2.transpose(cost_dhw[:, r0:r1].reshape(d, -1), dst=out_nd[r0 * w:r1 * w])
 
-    run_parallel([partial(rows, k) for k in range(workers)])
+    native.run_parallel([partial(rows, r0, r1) for r0, r1 in native.spans(h, workers)])
     return out_hwd

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from types import ModuleType
 from typing import Any
 
@@ -46,6 +47,22 @@ def use_native(enabled: bool) -> bool:
     global _enabled
     before, _enabled = _enabled, bool(enabled)
     return before
+
+
+@contextmanager
+def using(enabled: bool) -> Iterator[None]:
+    """The block runs with the compiled kernels on or off; the setting before is restored after."""
+    before = use_native(enabled)
+    try:
+        yield
+    finally:
+        use_native(before)
+
+
+def spans(n: int, parts: int) -> list[tuple[int, int]]:
+    """[0, n) cut into min(parts, n) (at least 1) contiguous (start, stop) pieces of near-equal size."""
+    edges = [round(k * n / max(1, min(parts, n))) for k in range(max(1, min(parts, n)) + 1)]
+    return list(zip(edges[:-1], edges[1:]))
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}

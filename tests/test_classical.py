@@ -18,9 +18,8 @@ PLANES_64 = geometry.inverse_depth_planes(64, 0.5, 50.0)
 def backend(request: pytest.FixtureRequest) -> str:
     if request.param == "native" and not native.available():
         pytest.skip("the compiled kernels were not built")
-    before = native.use_native(request.param == "native")
-    yield request.param
-    native.use_native(before)
+    with native.using(request.param == "native"):
+        yield request.param
 
 
 @pytest.mark.parametrize("shape", [(64, 23, 37), (13, 9, 21), (5, 4, 17), (1, 3, 3), (1030, 3, 4)])

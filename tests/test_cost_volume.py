@@ -87,13 +87,10 @@ def _opencv_and_native(fn):
     """fn() with the compiled kernel off, then on (skipped where it was not built)."""
     if not native.available():
         pytest.skip("the compiled kernels were not built")
-    before = native.use_native(False)
-    try:
+    with native.using(False):
         slow = fn()
-        native.use_native(True)
+    with native.using(True):
         return slow, fn()
-    finally:
-        native.use_native(before)
 
 
 @pytest.mark.parametrize("threads", [1, 2])
@@ -124,13 +121,10 @@ def test_planes_last_layout_holds_the_same_volume():
     for use in (False, True):
         if use and not native.available():
             continue
-        before = native.use_native(use)
-        try:
+        with native.using(use):
             last = cost_volume_fast(ref_n, meas_n, homs, planes_last=True)
             out = np.empty((24, 40, 8), np.float32).transpose(2, 0, 1)
             filled = cost_volume_fast(ref_n, meas_n, homs, out_dhw=out, planes_last=True)
-        finally:
-            native.use_native(before)
         assert last.shape == (8, 24, 40) and last.transpose(1, 2, 0).flags.c_contiguous
         assert filled is out or np.shares_memory(filled, out)
         np.testing.assert_allclose(last, planes, atol=1e-5)

@@ -155,11 +155,8 @@ def test_version_says_whether_the_compiled_kernels_run(monkeypatch):
     if not native.available():
         assert native.status() == "not built"
         return
-    before = native.use_native(True)
-    try:
+    with native.using(True):
         assert native.status() == "on"
-        native.use_native(False)
-        monkeypatch.setenv("MVDEPTH_NATIVE", "0")
+    monkeypatch.setenv("MVDEPTH_NATIVE", "0")
+    with native.using(False):
         assert native.status() == "off (MVDEPTH_NATIVE=0)" and native.kernels() is None
-    finally:
-        native.use_native(before)

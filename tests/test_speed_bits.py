@@ -134,3 +134,21 @@ def test_predictor_fused_and_plain_agree_and_feed_channels_last(tiny_weights):
 def test_predictor_rejects_zero_threads(tiny_weights):
     with pytest.raises(MvdepthError, match="threads"):
         Predictor(tiny_weights, threads=0)
+
+
+def test_spans_cut_a_range_into_near_equal_pieces():
+    from mvdepth_cli.native import spans
+
+    assert spans(5, 3) == [(0, 2), (2, 3), (3, 5)]
+    assert spans(3, 8) == [(0, 1), (1, 2), (2, 3)]  # never more pieces than items
+    assert spans(0, 2) == [(0, 0)] and spans(7, 0) == [(0, 7)]
+
+
+def test_native_switch_is_restored_after_an_error():
+    from mvdepth_cli import native
+
+    before = native.kernels()
+    with pytest.raises(RuntimeError), native.using(False):
+        assert native.kernels() is None
+        raise RuntimeError
+    assert native.kernels() is before
