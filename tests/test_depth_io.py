@@ -160,6 +160,28 @@ def test_colorize_and_preview(tmp_path: Path) -> None:
     assert preview.shape == (2, 2, 3) and preview[0, 0].tolist() == [0, 0, 0]
 
 
+def test_preview_is_a_palette_png_of_255_turbo_levels_and_black(tmp_path: Path) -> None:
+    inv = np.array([[0.0, 0.2, 1.0], [3.0, np.nan, -1.0]], np.float32)
+    # level = round(254 v), clipped to 0-254 (3.0 is above vmax); invalid (nan, <= 0) -> 255 = black
+    assert depth_io.preview_levels(inv, vmin=0.0, vmax=1.0).tolist() == [[255, 51, 254], [254, 255, 255]]
+    depth_io.write_preview_png(tmp_path / "p.png", inv, vmin=0.0, vmax=1.0)
+    data = (tmp_path / "p.png").read_bytes()
+    assert data[12:16] == b"IHDR" and data[24:26] == bytes([8, 3])  # 8-bit palette
+    turbo = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
+    # level k shows turbo entry round(k * 255 / 254): both ends of the colour map are kept
+    expected = [[[0, 0, 0], turbo[51], turbo[255]], [turbo[255], [0, 0, 0], [0, 0, 0]]]
+    assert depth_io.read_rgb(tmp_path / "p.png").tolist() == np.array(expected).tolist()
+    big = np.random.default_rng(0).uniform(0.1, 2.0, (97, 131)).astype(np.float32)
+    depth_io.write_preview_png(tmp_path / "big.png", big)
+    levels = depth_io.preview_levels(big)
+    assert levels.min() == 0 and levels.max() == 254  # the 1st-99th percentile range spans the levels
+    colours = turbo[np.rint(np.arange(255) * 255 / 254).astype(int)]
+    assert np.array_equal(depth_io.read_rgb(tmp_path / "big.png"), colours[levels])
+    image = pytest.importorskip("PIL.Image")  # a second decoder agrees, where installed
+    with image.open(tmp_path / "big.png") as im:
+        assert im.mode == "P" and np.array_equal(np.asarray(im.convert("RGB")), colours[levels])
+
+
 def test_write_ply_binary(tmp_path: Path) -> None:
     points = np.array([[1, 2, 3], [-1, 0.5, 9]], np.float32)
     colors = np.array([[255, 0, 7], [1, 2, 3]], np.uint8)
