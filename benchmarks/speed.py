@@ -36,6 +36,7 @@ from mvdepth_cli.geometry import inverse_depth_planes, make_K, plane_homographie
 from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.sequence import run_sequence
+from mvdepth_cli.sequence_stream import FrameWorkers, plan_workers
 
 W, H, N_PLANES = 320, 256, 64
 K = make_K(0.8 * W, 0.8 * W, W / 2 - 0.5, H / 2 - 0.5)
@@ -162,6 +163,22 @@ def bench_model(name: str, weights: Path | None, precision: str, scene: dict, ar
     return row, p
 
 
+def parallel_predict_fps(p: Predictor, scene: dict, workers: int, threads: int | None, n_frames: int) -> float:
+    """Frames/s of `Predictor.predict_timed` on `workers` threads at once (as `run_sequence` runs it),
+    in memory: no reading, selection, scoring or writing."""
+    pool = FrameWorkers(workers, threads)
+    try:
+        call = lambda: p.predict_timed(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"], threads)  # noqa: E731
+        for f in [pool.submit(call) for _ in range(2 * workers)]:  # warm-up at this thread count
+            f.result()
+        t0 = time.perf_counter()
+        for f in [pool.submit(call) for _ in range(n_frames)]:
+            f.result()
+        return n_frames / (time.perf_counter() - t0)
+    finally:
+        pool.close()
+
+
 def peak_rss_mb(paths: dict, weights: Path, precision: str, device: str) -> float | None:
     """Peak resident memory (MiB) of a `mvdepth predict` subprocess on the 320x256 pair."""
     cmd = [sys.executable, "-m", "mvdepth_cli", "predict", *map(str, paths["images"]), "--poses", str(paths["poses"]),
@@ -258,17 +275,23 @@ def main() -> None:
 
         res["sequence"] = []
         folder = write_sequence(tmp / "seq", canvas, 8 if args.quick else 40)
+        n_workers, threads_each = plan_workers(torch.device(args.device))
         for precision, p in predictors.items():
             result = run_sequence(folder, tmp / f"seq-out-{precision}", predictor=p, progress=False, resume=False)
             fps = result.timing["frames_per_second"]
             predict_fps = next(r["fps"] for r in res["models"]
                                if r["model"] == "default" and r["precision"] == precision and not r["compiled"])
+            parallel_fps = parallel_predict_fps(p, scene, n_workers, threads_each, 10 if args.quick else 60)
             res["sequence"].append({"precision": precision, "frames": result.n_predicted, "fps": fps,
+                                    "workers": n_workers, "threads_per_worker": threads_each,
                                     "predict_fps": predict_fps, "ratio": fps / predict_fps,
+                                    "parallel_predict_fps": parallel_fps, "ratio_to_parallel": fps / parallel_fps,
                                     "stages_ms_per_frame": {k: v["per_frame"]
                                                             for k, v in result.timing["stages_ms"].items()}})
             print(f"sequence (default model, {precision}, {result.n_predicted} frames, load + select + predict + write "
-                  f"+ metrics): {fps:.1f} frames/s = {fps / predict_fps:.2f} x predict-only")
+                  f"+ metrics, {n_workers} frames at once): {fps:.1f} frames/s = {fps / predict_fps:.2f} x predict-only "
+                  f"({predict_fps:.1f}); {fps / parallel_fps:.2f} x predict-only with the same {n_workers} frames at once "
+                  f"and no files ({parallel_fps:.1f})")
         del predictors
 
         (tmp / "pair").mkdir()

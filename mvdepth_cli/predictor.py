@@ -153,11 +153,13 @@ class Predictor:
         self.last_timings: dict[str, float] = {}
 
     def cost_volume(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
-                    ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                    ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray],
+                    threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Resize to the network size and build the cost volume -> (ref normalised hw3, cost_dhw).
 
         For the network, cost_dhw is a (D, H, W) view of (H, W, D) memory (the network's
-        channels_last input, so that `infer` copies nothing); C-contiguous for the classical methods."""
+        channels_last input, so that `infer` copies nothing); C-contiguous for the classical methods.
+        threads: this call's cost-volume threads (None = the predictor's)."""
         Ks = [np.asarray(k, np.float64) for k in K] if isinstance(K, (list, tuple)) else \
             [np.asarray(K, np.float64)] * (1 + len(meas_rgbs))
         if len(meas_rgbs) == 0:
@@ -188,12 +190,15 @@ class Predictor:
             cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],
                                      torch.from_numpy(np.stack(homs)).to(self.device)[None])[0]
             return imgs[0], cost
-        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=self.threads,
+        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=threads or self.threads,
                                          planes_last=self.method == "network")
 
     @torch.inference_mode()
-    def infer(self, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor) -> np.ndarray:
-        """Network-resolution inverse depth (1/m) from a normalised reference and its cost volume."""
+    def infer(self, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,
+              threads: int | None = None) -> np.ndarray:
+        """Network-resolution inverse depth (1/m) from a normalised reference and its cost volume.
+        threads: this call's copy / SGM threads (None = the predictor's; torch's own are process-wide)."""
+        threads = threads or self.threads
         if self.method == "network":
             cl = torch.channels_last
             # a 1 x H x W x C array seen as (1, C, H, W) has channels_last strides (batch stride
@@ -202,7 +207,7 @@ class Predictor:
             if isinstance(cost_dhw, np.ndarray):
                 cost_hwd = cost_dhw.transpose(1, 2, 0)  # `cost_volume` makes it in this layout
                 if not cost_hwd.flags.c_contiguous or cost_hwd.dtype != np.float32:
-                    cost_hwd = planes_last_copy(cost_dhw, self.threads)  # beats torch's transposing copy ~2x
+                    cost_hwd = planes_last_copy(cost_dhw, threads)  # beats torch's transposing copy ~2x
                 cost = torch.from_numpy(cost_hwd)[None].permute(0, 3, 1, 2)
             else:
                 cost = cost_dhw[None]
@@ -215,7 +220,7 @@ class Predictor:
         cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
         if self.method == "sgm":
             return classical.sgm_inverse_depth(cost, self.inv_depths, self.sgm_p1, self.sgm_p2,
-                                               threads=self.threads).astype(np.float32)
+                                               threads=threads).astype(np.float32)
         return classical.planesweep_inverse_depth(cost, self.inv_depths, box=self.box).astype(np.float32)
 
     def predict(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
@@ -224,17 +229,27 @@ class Predictor:
 
         Images: RGB uint8 H x W x 3 (measurement images may have their own size when K is a list);
         K: one 3x3 for all images or a list (reference first); poses: 4x4 camera-to-world, metres.
+        Sets `last_timings` (ms: cost_volume_ms, network_ms, total_ms).
         """
+        inv, self.last_timings = self.predict_timed(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws)
+        return inv
+
+    def predict_timed(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
+                      ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray],
+                      threads: int | None = None) -> tuple[np.ndarray, dict[str, float]]:
+        """`predict` -> (inverse depth, its timings in ms), touching no state of the predictor: several
+        threads may call it at once (what `run_sequence`'s frame-parallel workers do). threads: this
+        call's cost-volume / SGM threads (None = the predictor's)."""
         t0 = time.perf_counter()
-        ref_norm, cost = self.cost_volume(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws)
+        ref_norm, cost = self.cost_volume(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads)
         if self.device.type == "cuda":  # kernels run asynchronously: wait, or the split below is wrong
             torch.cuda.synchronize(self.device)
         t1 = time.perf_counter()
-        inv = self.infer(ref_norm, cost)
+        inv = self.infer(ref_norm, cost, threads)
         t2 = time.perf_counter()
         h, w = ref_rgb.shape[:2]
         if inv.shape != (h, w):
             inv = cv2.resize(inv, (w, h), interpolation=cv2.INTER_LINEAR)
-        self.last_timings = {"cost_volume_ms": (t1 - t0) * 1e3, "network_ms": (t2 - t1) * 1e3,
-                             "total_ms": (time.perf_counter() - t0) * 1e3}
-        return inv.astype(np.float32, copy=False)
+        timings = {"cost_volume_ms": (t1 - t0) * 1e3, "network_ms": (t2 - t1) * 1e3,
+                   "total_ms": (time.perf_counter() - t0) * 1e3}
+        return inv.astype(np.float32, copy=False), timings

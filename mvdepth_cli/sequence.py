@@ -10,8 +10,9 @@ the folder has ground-truth depth (prediction resized to it, nearest; valid 0.1-
 Before anything is written, the header of every image and depth file the run reads is checked
 (`Sequence.check_files`), so a bad file stops the run at once. Memory does not grow with the length
 of the sequence beyond the reader's frame list: a background thread (`sequence_stream.Prefetcher`)
-reads at most `QUEUE_SIZE` frames ahead of inference, only the images of measurement frames
-still to be used are held, frames.csv rows and world points are streamed to hidden temporary files,
+reads at most `QUEUE_SIZE` frames ahead of inference, `workers` frames are predicted at once
+(`sequence_stream.FrameWorkers`; at most one more waits for a worker) and settled in frame order,
+only the images of measurement frames still to be used are held, frames.csv rows and world points are streamed to hidden temporary files,
 and a frame's metrics are 13 numbers. Resume: a frame whose files all exist (each is written
 atomically) is not predicted again; its metrics and points are recomputed from its EXR, so the final
 files equal an uninterrupted run's. `RUN_STATE` records the settings and model the frame files come
@@ -27,7 +28,9 @@ import re
 import sys
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,7 +49,8 @@ from .pointcloud import POINTS_SUFFIX, PlyStream, frame_points, world_points
 from .predictor import MIN_BASELINE_M, Predictor
 from .sanity import SATURATED_FRACTION, check_sequence_overlap, saturated_fractions
 from .selection import measurement_keyframes, select_measurement_frames
-from .sequence_stream import QUEUE_SIZE, Job, Loaded, Prefetcher, StagedCsv, Writer  # noqa: F401 (QUEUE_SIZE, Loaded re-exported)
+from .sequence_stream import (QUEUE_SIZE, FrameWorkers, Job, Loaded, Prefetcher, StagedCsv,  # noqa: F401 (QUEUE_SIZE)
+                              Writer, plan_workers)
 
 FRAMES_CSV, SUMMARY_JSON, TIMING_JSON, WORLD_PLY = "frames.csv", "summary.json", "timing.json", "sequence.points.ply"
 RUN_STATE = ".mvdepth-sequence.json"  # the settings and model the folder's frame files come from (resume guard)
@@ -73,6 +77,22 @@ class SequenceResult:
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     complete: bool = True
+
+
+@dataclass
+class _InFlight:
+    """A frame between reading and settling: its job index `n`, inputs, image and prediction (None
+    when resumed from its files); or, with no job, a skipped frame's frames.csv row."""
+
+    n: int = -1
+    job: Job | None = None
+    item: Loaded | None = None
+    rgb: np.ndarray | None = None
+    future: Future | None = None
+    row: list[str] | None = None
+
+    def ready(self) -> bool:
+        return self.future is None or self.future.done()
 
 
 class _Stopped(BaseException):
@@ -228,7 +248,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                  min_baseline: float = 0.3, measurements: int = 2, every: int = 1, device: str = "cpu",
                  precision: str = "fp32", resume: bool = True, point_cloud: bool = False, depth_scale: float = 5000.0,
                  progress: bool = True, predictor: Predictor | None = None, max_frames: int | None = None,
-                 log: Callable[[str], None] | None = None) -> SequenceResult:
+                 log: Callable[[str], None] | None = None, workers: int | None = None) -> SequenceResult:
     """Depth maps of a posed sequence folder into `out_dir` (see the module docstring).
 
     Measurement frames follow the paper: frame 0, then each frame whose view angle (deg) or baseline
@@ -236,6 +256,9 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     recent ones before it (those at its own position left out). `every`: process every N-th frame.
     `predictor`: reuse a loaded one (then weights/method/device/precision are ignored). `log`: gets
     the reader's notes. `max_frames`: stop before predicting frame max_frames + 1, unfinished.
+    `workers`: frames predicted at once (None = `sequence_stream.plan_workers`' choice: 2 on a CPU
+    with 2+ threads, each with half of torch's threads, which are restored afterwards; 1 on a GPU).
+    The files do not depend on it.
     """
     t_start = time.perf_counter()
     _check_settings(min_angle, min_baseline, measurements, every, depth_scale)
@@ -286,15 +309,52 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     rows_nk = np.full((len(jobs), len(FRAME_KEYS)), np.nan)
     has_gt = np.zeros(len(jobs), dtype=bool)
     stage_s = dict.fromkeys(STAGES, 0.0)
-    n_pred = n_resumed = n_saturated = 0
+    n_pred = n_resumed = n_saturated = n_submitted = 0
     near_m, far_m = predictor.settings.min_depth, predictor.settings.max_depth
     bar = tqdm(total=len(jobs), unit="frame", desc=seq.name, disable=not progress, file=sys.stderr)
     loader = Prefetcher(seq, jobs, out)
     images: dict[int, np.ndarray] = {}  # the images of frames a later job still uses
+    in_flight: deque[_InFlight] = deque()  # frames read (and predicting), settled in frame order
     rows: StagedCsv | None = None
     world: PlyStream | None = None
+    n_workers, threads_each = plan_workers(predictor.device, workers)
+    pool = FrameWorkers(n_workers, threads_each)
     writer = Writer()
     clipped: list[str] = []  # frames whose depth PNG has pixels too far for uint16 (from the writer)
+
+    def settle() -> None:
+        """The oldest frame in flight: hand its files to the writer, score it, write its row."""
+        nonlocal n_pred, n_resumed, n_saturated
+        f = in_flight.popleft()
+        if f.job is None:
+            rows.writerow(f.row)
+            return
+        frame = seq.frames[f.job.index]
+        if f.future is not None:
+            inv, t_ms = f.future.result()
+            stage_s["cost_volume"] += t_ms["cost_volume_ms"] / 1e3
+            stage_s["network"] += t_ms["network_ms"] / 1e3
+            writer.submit(functools.partial(_write_frame, out, frame.name, inv, f.rgb, frame.K, depth_scale,
+                                            point_cloud, clipped))
+            n_pred += 1
+        else:
+            inv = f.item.inv_depth
+            n_resumed += 1
+        n_saturated += max(saturated_fractions(inv, near_m, far_m)) > SATURATED_FRACTION
+        t3 = time.perf_counter()
+        metrics = None
+        if f.item.gt_depth is not None:
+            metrics = _score(seq, f.job.index, inv, f.item.gt_depth)
+            rows_nk[f.n] = [metrics[k] for k in FRAME_KEYS]
+            has_gt[f.n] = True
+        t4 = time.perf_counter()
+        if world is not None:
+            world.add(*world_points(inv, f.rgb, frame.K, frame.world_T_cam))
+        stage_s["metrics"] += t4 - t3
+        stage_s["points"] += time.perf_counter() - t4
+        rows.writerow(_csv_row(seq, f.job.index, list(f.job.meas), measurements, scored, metrics=metrics))
+        bar.update(1)
+
     try:
         rows = StagedCsv(out / FRAMES_CSV, _csv_header(measurements, scored))
         world = PlyStream(out / WORLD_PLY) if point_cloud else None
@@ -304,59 +364,49 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
             loader.start()
             n = 0
             for i in selected:
-                name = seq.frames[i].name
                 if not meas_of[i]:
                     why = ("no measurement frame yet" if i == 0 else
                            "its measurement frames are where it is (no baseline)")
-                    skipped.append((name, why))
-                    rows.writerow(_csv_row(seq, i, [], measurements, scored, note=why))
-                    continue
-                job = jobs[n]
-                if not job.resume and max_frames is not None and n_pred >= max_frames:
-                    raise _Stopped
-                t0 = time.perf_counter()
-                item = loader.get()
-                t1 = time.perf_counter()
-                stage_s["wait"] += t1 - t0
-                stage_s["load"] += item.load_s
-                images.update(item.images)
-                frame = seq.frames[i]
-                if item.inv_depth is None:
-                    inv = predictor.predict(images[i], [images[m] for m in job.meas], [frame.K] +
-                                            [seq.frames[m].K for m in job.meas], frame.world_T_cam,
-                                            [seq.frames[m].world_T_cam for m in job.meas])
-                    stage_s["cost_volume"] += predictor.last_timings["cost_volume_ms"] / 1e3
-                    stage_s["network"] += predictor.last_timings["network_ms"] / 1e3
-                    writer.submit(functools.partial(_write_frame, out, name, inv, images[i], frame.K, depth_scale,
-                                                    point_cloud, clipped))
-                    n_pred += 1
+                    skipped.append((seq.frames[i].name, why))
+                    in_flight.append(_InFlight(row=_csv_row(seq, i, [], measurements, scored, note=why)))
                 else:
-                    inv = item.inv_depth
-                    n_resumed += 1
-                n_saturated += max(saturated_fractions(inv, near_m, far_m)) > SATURATED_FRACTION
-                t3 = time.perf_counter()
-                metrics = None
-                if item.gt_depth is not None:
-                    metrics = _score(seq, i, inv, item.gt_depth)
-                    rows_nk[n] = [metrics[k] for k in FRAME_KEYS]
-                    has_gt[n] = True
-                t4 = time.perf_counter()
-                if world is not None:
-                    world.add(*world_points(inv, images[i], frame.K, frame.world_T_cam))
-                stage_s["metrics"] += t4 - t3
-                stage_s["points"] += time.perf_counter() - t4
-                rows.writerow(_csv_row(seq, i, list(job.meas), measurements, scored, metrics=metrics))
-                for k in item.release:
-                    images.pop(k, None)
-                n += 1
-                bar.update(1)
+                    job = jobs[n]
+                    if not job.resume and max_frames is not None and n_submitted >= max_frames:
+                        while in_flight:
+                            settle()
+                        raise _Stopped
+                    t0 = time.perf_counter()
+                    item = loader.get()
+                    stage_s["wait"] += time.perf_counter() - t0
+                    stage_s["load"] += item.load_s
+                    images.update(item.images)
+                    future = None
+                    if item.inv_depth is None:
+                        frame = seq.frames[i]
+                        future = pool.submit(predictor.predict_timed, images[i], [images[m] for m in job.meas],
+                                             [frame.K] + [seq.frames[m].K for m in job.meas], frame.world_T_cam,
+                                             [seq.frames[m].world_T_cam for m in job.meas], threads_each)
+                        n_submitted += 1
+                    in_flight.append(_InFlight(n, job, item, images.get(i), future))
+                    for k in item.release:
+                        images.pop(k, None)
+                    n += 1
+                # settle what is ready; wait for the oldest prediction once every worker is busy and
+                # one more is queued (so that settling a frame here never leaves a worker idle)
+                while in_flight and (in_flight[0].ready() or
+                                     sum(f.future is not None for f in in_flight) > n_workers):
+                    settle()
+            while in_flight:
+                settle()
+        pool.close()
         writer.finish()  # every frame's files are on disk before frames.csv says they are
         rows.commit()
         if world is not None:
             world.close()
     except BaseException as e:
-        # the frames predicted so far are whole: write them (also when something else failed, so that
-        # a rerun resumes after them), unless writing is what failed
+        pool.close()
+        # the frames predicted and settled so far are whole: write them (also when something else
+        # failed, so that a rerun resumes after them), unless writing is what failed
         write_error: BaseException | None = None
         if writer.failed:
             writer.abandon()
@@ -376,6 +426,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
         return SequenceResult(out, seq.format, n_pred, n_resumed, skipped, None, notes=seq.notes,
                               warnings=seq.warnings, complete=False)
     finally:
+        pool.close()
         loader.close()
         bar.close()
     if n_saturated > len(jobs) / 2:

@@ -182,7 +182,7 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
                                                      tmp_path: Path) -> None:
     out = tmp_path / "out"
     predictor = Predictor(weights=weights)
-    real_predict, calls = predictor.predict, []
+    real_predict, calls = predictor.predict_timed, []
 
     def crash_after_five(*args, **kwargs):
         if len(calls) == 5:
@@ -190,7 +190,7 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
         calls.append(1)
         return real_predict(*args, **kwargs)
 
-    predictor.predict = crash_after_five
+    predictor.predict_timed = crash_after_five  # what the sequence's workers call
     with pytest.raises(RuntimeError, match="simulated crash"):
         run_sequence(hand_folder, out, weights=weights, predictor=predictor, point_cloud=True, progress=False)
     left = sorted(os.listdir(out))
@@ -226,6 +226,60 @@ def _complete_file(path: Path) -> bool:
     if path.name.endswith(".json"):
         return isinstance(json.loads(path.read_text()), dict)
     return False
+
+
+def test_frames_predicted_at_once_give_the_same_files_in_frame_order(reference, hand_folder: Path, weights: Path,
+                                                                      tmp_path: Path) -> None:
+    import random
+
+    import torch
+
+    threads_before = torch.get_num_threads()
+    for workers in (1, 3):
+        predictor = Predictor(weights=weights)
+        real_predict, rng, order = predictor.predict_timed, random.Random(workers), []
+
+        def late(*args, **kwargs):  # finishes out of order: later frames often before earlier ones
+            time.sleep(rng.uniform(0.0, 0.03))
+            result = real_predict(*args, **kwargs)
+            order.append(float(result[0].sum()))
+            return result
+
+        predictor.predict_timed = late
+        out = tmp_path / f"w{workers}"
+        run_sequence(hand_folder, out, predictor=predictor, weights=weights, point_cloud=True, progress=False,
+                     workers=workers)
+        assert torch.get_num_threads() == threads_before  # set to 1 per worker for the run, then restored
+        assert len(order) == 12
+        for name in ("frames.csv", "summary.json", "sequence.points.ply", *(f"{n}.invdepth.exr" for n in NAMES[2:14])):
+            assert (out / name).read_bytes() == (reference[0] / name).read_bytes(), (workers, name)
+    bad = invoke("sequence", hand_folder, "--out", tmp_path / "bad", "--weights", weights, "--workers", "0")
+    assert bad.exit_code == 2 and "--workers" in bad.output and not (tmp_path / "bad").exists()
+
+
+def test_plan_workers_splits_the_cpu_threads(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.sequence_stream import FrameWorkers, plan_workers
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 8)
+    assert plan_workers(cpu) == (2, 4) and plan_workers(cpu, 3) == (3, 2) and plan_workers(cpu, 16) == (16, 1)
+    assert plan_workers(cpu, 1) == (1, None)  # one frame at a time: the predictor's own threads
+    assert plan_workers(cuda) == (1, None) and plan_workers(cuda, 2) == (2, None)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    assert plan_workers(cpu) == (1, None)
+    for bad in (0, -1, 1.5):
+        with pytest.raises(MvdepthError, match="workers"):
+            plan_workers(cpu, bad)
+    monkeypatch.undo()
+    before = torch.get_num_threads()
+    pool = FrameWorkers(2, 1)
+    assert torch.get_num_threads() == 1 and pool.submit(torch.get_num_threads).result() == 1
+    pool.close()
+    pool.close()  # a second close does nothing
+    assert torch.get_num_threads() == before
 
 
 def test_sigkill_leaves_only_complete_files_and_a_rerun_matches(weights: Path, tmp_path: Path) -> None:
