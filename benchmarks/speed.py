@@ -102,12 +102,13 @@ def camera(k: int) -> np.ndarray:
 
 
 def write_sequence(folder: Path, canvas: np.ndarray, n_frames: int) -> Path:
-    """A DeepVideoMVS-layout folder (images/, depth/ in mm, poses.txt, K.txt) of the camera path."""
+    """A DeepVideoMVS-layout folder (images/, depth/ in mm, poses.txt, K.txt) of the camera path,
+    cameras 0-39 and back again, as often as `n_frames` takes."""
     (folder / "images").mkdir(parents=True)
     (folder / "depth").mkdir()
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     rays_hw3 = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
-    poses = [camera(k) for k in range(n_frames)]
+    poses = [camera(k % 80 if k % 80 < 40 else 79 - k % 80) for k in range(n_frames)]  # there and back
     for k, T in enumerate(poses):
         cv2.imwrite(str(folder / "images" / f"{k:05d}.png"), view(canvas, T)[:, :, ::-1])
         depth_m = (PLANE_Z_M - T[2, 3]) / (rays_hw3 @ T[:3, :3].T)[..., 2]
@@ -274,17 +275,22 @@ def main() -> None:
               + ("; * = torch.compile" if args.compile else ""))
 
         res["sequence"] = []
-        folder = write_sequence(tmp / "seq", canvas, 8 if args.quick else 40)
+        folder = write_sequence(tmp / "seq", canvas, 8 if args.quick else 100)
         n_workers, threads_each = plan_workers(torch.device(args.device))
         for precision, p in predictors.items():
+            # predict-only FPS (as in the table) measured again just before and after the sequence
+            # run, so that the ratio compares two figures of the same minute on this noisy machine
+            call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
+            before_fps = 1e3 / median_ms(call, args.reps, args.warmup)
             result = run_sequence(folder, tmp / f"seq-out-{precision}", predictor=p, progress=False, resume=False)
             fps = result.timing["frames_per_second"]
-            predict_fps = next(r["fps"] for r in res["models"]
-                               if r["model"] == "default" and r["precision"] == precision and not r["compiled"])
+            after_fps = 1e3 / median_ms(call, args.reps, args.warmup)
+            predict_fps = (before_fps + after_fps) / 2
             parallel_fps = parallel_predict_fps(p, scene, n_workers, threads_each, 10 if args.quick else 60)
             res["sequence"].append({"precision": precision, "frames": result.n_predicted, "fps": fps,
                                     "workers": n_workers, "threads_per_worker": threads_each,
-                                    "predict_fps": predict_fps, "ratio": fps / predict_fps,
+                                    "predict_fps": predict_fps, "predict_fps_before_after": [before_fps, after_fps],
+                                    "ratio": fps / predict_fps,
                                     "parallel_predict_fps": parallel_fps, "ratio_to_parallel": fps / parallel_fps,
                                     "stages_ms_per_frame": {k: v["per_frame"]
                                                             for k, v in result.timing["stages_ms"].items()}})

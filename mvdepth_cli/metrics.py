@@ -29,6 +29,7 @@ import numpy as np
 MIN_DEPTH_M = 0.1
 MAX_DEPTH_M = 50.0
 CP_THRESHOLD = 0.10
+_LOG_DELTA = float(np.log(1.25))  # delta_k: max(d/g, g/d) < 1.25^k
 
 ERROR_KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "abs_rel", "sq_rel", "rmse", "rmse_log",
               "delta1", "delta2", "delta3")
@@ -78,22 +79,24 @@ def depth_metrics(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarra
     if n == 0:
         return out
     d, g = pred[both], gt[both]
+    # each quantity once, in as few passes as the formulas allow (equal to the textbook forms to
+    # float64 rounding): |1/d - 1/g| = rel / d, (d - g)^2 / g = rel |d - g|, max(d/g, g/d) < t
+    # <=> |z| < log t, with z = log(d / g). No np.dot: its BLAS threads would compete with inference.
     abs_err = np.abs(d - g)
     rel = abs_err / g
-    z = np.log(d) - np.log(g)
-    ratio = np.maximum(d / g, g / d)
+    z = np.log(d / g)
+    abs_z = np.abs(z)
+    mean_z2 = float(np.mean(z * z))
     out.update(
         l1_rel=float(rel.mean()),
-        l1_inv=float(np.abs(1.0 / d - 1.0 / g).mean()),
-        sc_inv=float(np.sqrt(max(float(np.mean(z**2) - np.mean(z) ** 2), 0.0))),
-        cp=float(100.0 * np.mean(rel < CP_THRESHOLD)),
+        l1_inv=float((rel / d).mean()),
+        sc_inv=float(np.sqrt(max(mean_z2 - float(z.mean()) ** 2, 0.0))),
+        cp=100.0 * np.count_nonzero(rel < CP_THRESHOLD) / n,
         abs_rel=float(rel.mean()),
-        sq_rel=float(np.mean(abs_err**2 / g)),
-        rmse=float(np.sqrt(np.mean(abs_err**2))),
-        rmse_log=float(np.sqrt(np.mean(z**2))),
-        delta1=float(np.mean(ratio < 1.25)),
-        delta2=float(np.mean(ratio < 1.25**2)),
-        delta3=float(np.mean(ratio < 1.25**3)),
+        sq_rel=float(np.mean(rel * abs_err)),
+        rmse=float(np.sqrt(np.mean(abs_err * abs_err))),
+        rmse_log=float(np.sqrt(mean_z2)),
+        **{f"delta{k}": np.count_nonzero(abs_z < k * _LOG_DELTA) / n for k in (1, 2, 3)},
     )
     return out
 

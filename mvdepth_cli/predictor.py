@@ -6,6 +6,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import List, Optional, Union  # noqa: UP035 - TorchScript reads these annotations
 
 import cv2
 import numpy as np
@@ -24,21 +25,26 @@ MIN_BASELINE_M = 1e-4
 _FUSABLE = {nn.ReLU: "relu", nn.Sigmoid: "sigmoid"}
 
 
-class FusedConv2d(nn.Conv2d):
+class FusedConv2d(nn.Module):
     """A Conv2d with the activation after it run inside the same oneDNN call (CPU inference only).
 
-    Saves one pass over every activation map; the weights are the original module's tensors.
+    Saves one pass over every activation map; the weights are the original module's tensors. Its
+    forward is TorchScript-compatible, so that `trace_network` can put it in a graph.
     """
 
     def __init__(self, conv: nn.Conv2d, activation: str) -> None:
-        super().__init__(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
-                         conv.dilation, conv.groups, conv.bias is not None, device="meta")
+        super().__init__()
         self.weight, self.bias, self.activation = conv.weight, conv.bias, activation
+        self.padding: list[int] = list(conv.padding)
+        self.stride: list[int] = list(conv.stride)
+        self.dilation: list[int] = list(conv.dilation)
+        self.groups: int = conv.groups
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scalars: List[Optional[Union[int, float, complex]]] = []  # the op's Scalar?[]: none for relu / sigmoid
         return torch.ops.mkldnn._convolution_pointwise(
-            x.contiguous(memory_format=torch.channels_last), self.weight, self.bias, list(self.padding),
-            list(self.stride), list(self.dilation), self.groups, self.activation, [], "")
+            x.contiguous(memory_format=torch.channels_last), self.weight, self.bias, self.padding, self.stride,
+            self.dilation, self.groups, self.activation, scalars, None)
 
 
 @functools.cache
@@ -73,6 +79,25 @@ def fuse_activations(model: nn.Module) -> int:
                 seq[i], seq[j] = FusedConv2d(conv, _FUSABLE[type(children[j])]), nn.Identity()
                 n_fused += 1
     return n_fused
+
+
+def trace_network(model: nn.Module, ref_b3hw: torch.Tensor, cost_bdhw: torch.Tensor) -> nn.Module | None:
+    """`model` as a TorchScript graph traced on these inputs (its `FusedConv2d`s scripted first), or
+    None where this torch cannot trace it. Same numbers as the module (tests compare them bit for
+    bit); faster on a CPU (no Python between layers), and the whole forward pass runs without the
+    GIL, so frames predicted on parallel threads do not stall each other or the threads that read
+    and write files. Shares the module's weights."""
+    try:
+        with warnings.catch_warnings():  # torch.jit's deprecation notes and the tracer's notes on the shape check
+            warnings.simplefilter("ignore")
+            for parent in list(model.modules()):
+                for name, child in list(parent.named_children()):
+                    if isinstance(child, FusedConv2d):
+                        setattr(parent, name, torch.jit.script(child))
+            with torch.no_grad():
+                return torch.jit.trace(model, (ref_b3hw, cost_bdhw), check_trace=False)
+    except Exception:  # noqa: BLE001 - any failure: the eager module still runs
+        return None
 
 
 def resolve_device(device: str) -> torch.device:
@@ -111,12 +136,14 @@ class Predictor:
     threads: torch intra-op and cost-volume threads (process-wide torch setting; None = leave as is).
     fuse: on CPU, run each convolution and its activation as one oneDNN call where this torch can.
     compile: torch.compile the network (faster, but the first call compiles for ~20 s or more).
+    trace: on CPU, run the network as a TorchScript graph (`trace_network`: same numbers, faster,
+    GIL-free); `traced` says whether it does.
     """
 
     def __init__(self, weights: str | Path | None = None, device: str = "cpu", precision: str = "fp32",
                  method: str = "network", net_size: tuple[int, int] | None = None,
                  sgm_p1: float = 2.0, sgm_p2: float = 64.0, box: int = 5, threads: int | None = None,
-                 fuse: bool = True, compile: bool = False) -> None:
+                 fuse: bool = True, compile: bool = False, trace: bool = True) -> None:
         if method not in METHODS:
             raise MvdepthError(f"unknown method '{method}' (use one of {', '.join(METHODS)})")
         if precision not in ("fp32", "bf16", "fp16"):
@@ -149,6 +176,12 @@ class Predictor:
         if w % 32 or h % 32:
             raise MvdepthError(f"network size {w}x{h} must be a multiple of 32")
         self.net_width, self.net_height = w, h
+        self.traced = False
+        if self.model is not None and trace and not compile and self.device.type == "cpu":
+            shapes = ((1, 3, h, w), (1, self.settings.n_planes, h, w))
+            inputs = [torch.zeros(s, dtype=self.dtype).contiguous(memory_format=torch.channels_last) for s in shapes]
+            graph = trace_network(self.model, *inputs)
+            self._net, self.traced = (graph, True) if graph is not None else (self._net, False)
         self.inv_depths = inverse_depth_planes(self.settings.n_planes, self.settings.min_depth, self.settings.max_depth)
         self.last_timings: dict[str, float] = {}
 

@@ -120,8 +120,8 @@ def test_fused_network_equals_unfused():
 @needs_fusion
 def test_predictor_fused_and_plain_agree_and_feed_channels_last(tiny_weights):
     ref, meas, K, world_T_ref, poses = plane_scene(1.5, height=96, width=128, baseline_m=0.15)
-    fused, plain = Predictor(tiny_weights), Predictor(tiny_weights, fuse=False)
-    assert fused.n_fused == 24 and plain.n_fused == 0
+    fused, plain = Predictor(tiny_weights, trace=False), Predictor(tiny_weights, fuse=False, trace=False)
+    assert fused.n_fused == 24 and plain.n_fused == 0 and not fused.traced  # eager: hooks see the layers
     strides = []
     fused.model.conv1[0].register_forward_pre_hook(lambda _m, args: strides.append(args[0].stride()))
     a = fused.predict(ref, meas, K, world_T_ref, poses)
@@ -129,6 +129,37 @@ def test_predictor_fused_and_plain_agree_and_feed_channels_last(tiny_weights):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # the reference + cost volume concatenation reached conv1 as channels_last, batch stride included
     assert strides == [(96 * 128 * 67, 1, 128 * 67, 67)]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("fuse", [True, False])
+def test_traced_network_gives_the_eager_modules_numbers_bit_for_bit(tiny_weights, precision, fuse):
+    ref, meas, K, world_T_ref, poses = plane_scene(1.5, height=96, width=128, baseline_m=0.15)
+    traced = Predictor(tiny_weights, precision=precision, fuse=fuse)
+    eager = Predictor(tiny_weights, precision=precision, fuse=fuse, trace=False)
+    assert traced.traced and not eager.traced and traced.n_fused == eager.n_fused
+    assert isinstance(traced._net, torch.jit.ScriptModule)
+    a = traced.predict(ref, meas, K, world_T_ref, poses)
+    b = eager.predict(ref, meas, K, world_T_ref, poses)
+    assert np.array_equal(a, b)
+    g = torch.Generator().manual_seed(3)  # all four scales, on inputs other than the trace's zeros
+    x = torch.randn(1, 3, 96, 128, generator=g).to(traced.dtype).contiguous(memory_format=torch.channels_last)
+    c = (3 * torch.rand(1, 64, 96, 128, generator=g)).to(traced.dtype).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        assert all(torch.equal(u, v) for u, v in zip(traced._net(x, c), eager._net(x, c)))
+
+
+def test_predictor_runs_eagerly_where_tracing_fails(tiny_weights, monkeypatch):
+    def broken(*_args, **_kwargs):
+        raise RuntimeError("this torch cannot trace")
+
+    monkeypatch.setattr(torch.jit, "trace", broken)
+    ref, meas, K, world_T_ref, poses = plane_scene(1.5, height=96, width=128, baseline_m=0.15)
+    p = Predictor(tiny_weights)
+    assert not p.traced and p._net is p.model
+    monkeypatch.undo()
+    assert np.array_equal(p.predict(ref, meas, K, world_T_ref, poses),
+                          Predictor(tiny_weights).predict(ref, meas, K, world_T_ref, poses))
 
 
 def test_predictor_rejects_zero_threads(tiny_weights):
