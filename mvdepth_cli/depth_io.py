@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import OpenEXR
 
+from . import native
 from .errors import MvdepthError, MvdepthWarning, file_error
 from .image_header import header_from_bytes
 
@@ -187,7 +188,13 @@ def depth_to_uint16(depth_m_hw: np.ndarray, scale: float = 5000.0) -> tuple[np.n
     Invalid depths (0, negative, NaN, inf) become 0; valid depths whose code would be 0 or above
     65535 also become 0 (= invalid) and are counted.
     """
-    depth = np.asarray(depth_m_hw, dtype=np.float64)
+    depth = np.asarray(depth_m_hw)
+    kernels = native.kernels()
+    if kernels is not None and depth.dtype == np.float32:  # one pass (float32 depth: the same float64 product)
+        depth = np.ascontiguousarray(depth)
+        code = np.empty(depth.shape, np.uint16)
+        return code, kernels.depth_codes(depth, code, depth.size, float(scale))
+    depth = depth.astype(np.float64, copy=False)
     with np.errstate(invalid="ignore", over="ignore"):  # whole-array passes: fast on 12-megapixel maps
         code = np.rint(depth * scale)
         valid = (depth > 0) & np.isfinite(depth)
@@ -261,8 +268,12 @@ def inverse_to_depth(inv_depth_hw: np.ndarray) -> np.ndarray:
     """Inverse depth (1/m) -> depth (m); non-positive or non-finite inverse depth -> 0 (invalid)."""
     inv = np.asarray(inv_depth_hw, dtype=np.float32)
     depth = np.zeros(inv.shape, dtype=np.float32)
+    if (kernels := native.kernels()) is not None:  # one pass
+        kernels.inverse_to_depth(np.ascontiguousarray(inv), depth, inv.size)
+        return depth
     valid = np.isfinite(inv) & (inv > 0)
-    depth[valid] = 1.0 / inv[valid]
+    with np.errstate(over="ignore"):  # 1 / a subnormal: inf, cleaned to 0
+        depth[valid] = 1.0 / inv[valid]
     return _clean_depth(depth)
 
 
@@ -363,15 +374,24 @@ def preview_levels(inv_depth_hw: np.ndarray, vmin: float | None = None, vmax: fl
     """Inverse depth -> uint8 H x W indices into the preview palette: round(254 (v - vmin) / (vmax - vmin))
     clipped to 0-254, 255 where invalid (not finite or <= 0). The range defaults to the 1st-99th
     percentile of the valid values."""
-    inv = np.asarray(inv_depth_hw, dtype=np.float32)
-    valid = np.isfinite(inv) & (inv > 0)
-    low, high = robust_range(inv, valid)
+    inv = np.ascontiguousarray(inv_depth_hw, dtype=np.float32)
+    kernels = native.kernels()
+    if kernels is not None:  # the same range and levels: np.percentile's arithmetic, then one pass
+        count, low, high = kernels.positive_percentiles(inv, inv.size, 1.0, 99.0)
+        low, high = (low, max(high, low + 1e-6)) if count else (0.0, 1.0)
+    else:
+        valid = np.isfinite(inv) & (inv > 0)
+        low, high = robust_range(inv, valid)
     low, high = (low if vmin is None else float(vmin)), (high if vmax is None else float(vmax))
-    scale = (_PREVIEW_LEVELS - 1) / max(high - low, 1e-12)
-    shifted = np.where(valid, inv, np.float32(low)) - np.float32(low)
+    low32, scale32 = np.float32(low), np.float32((_PREVIEW_LEVELS - 1) / max(high - low, 1e-12))
+    if kernels is not None:
+        levels = np.empty(inv.shape, np.uint8)
+        kernels.preview_levels(inv, levels, inv.size, float(low32), float(scale32), _PREVIEW_LEVELS - 1)
+        return levels
+    shifted = np.where(valid, inv, low32) - low32
     np.clip(shifted, 0.0, None, out=shifted)
-    levels = cv2.convertScaleAbs(shifted, alpha=scale)  # rounds, saturates at 255
-    np.minimum(levels, _PREVIEW_LEVELS - 1, out=levels)
+    with np.errstate(over="ignore"):  # a huge inverse depth: inf, clipped to the top level
+        levels = np.minimum(np.rint(shifted * scale32), _PREVIEW_LEVELS - 1).astype(np.uint8)  # ties to even
     levels[~valid] = _PREVIEW_LEVELS
     return levels
 

@@ -26,6 +26,8 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
+from . import native
+
 MIN_DEPTH_M = 0.1
 MAX_DEPTH_M = 50.0
 CP_THRESHOLD = 0.10
@@ -63,42 +65,64 @@ def depth_metrics(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarra
     gt = np.asarray(gt_depth, dtype=np.float64)
     if pred.shape != gt.shape:
         raise ValueError(f"prediction shape {pred.shape} differs from ground truth {gt.shape}")
-    if valid is None:
-        gt_ok = valid_gt_mask(gt, min_depth, max_depth)
-    else:
+    if valid is not None:
         valid = np.asarray(valid, dtype=bool)
         if valid.shape != gt.shape:
             raise ValueError(f"valid mask shape {valid.shape} differs from ground truth {gt.shape}")
-        with np.errstate(invalid="ignore"):
-            gt_ok = valid & np.isfinite(gt) & (gt > 0)
-    both = gt_ok & valid_pred_mask(pred)
-    n_gt, n = int(gt_ok.sum()), int(both.sum())
+    kernels = native.kernels()
+    if valid is None and kernels is not None:  # one pass, same sums to float64 rounding
+        rows = gt.shape[0] if gt.ndim == 2 else 1
+        sums = kernels.metric_sums(np.ascontiguousarray(pred), np.ascontiguousarray(gt), rows,
+                                   gt.size // max(rows, 1), float(min_depth), float(max_depth), CP_THRESHOLD, _LOG_DELTA)
+    else:
+        sums = _metric_sums(pred, gt, valid, min_depth, max_depth)
+    n_gt, n = int(sums[0]), int(sums[1])
     out: dict[str, float] = {k: float("nan") for k in ERROR_KEYS}
     out["density"] = n / n_gt if n_gt else float("nan")
     out["n_pixels"] = n
     if n == 0:
         return out
+    s_rel, s_rel_d, s_z, s_z2, n_cp, s_rel_abs, s_abs2, *n_delta = sums[2:]
+    mean_z2 = s_z2 / n
+    out.update(
+        l1_rel=s_rel / n,
+        l1_inv=s_rel_d / n,
+        sc_inv=float(np.sqrt(max(mean_z2 - (s_z / n) ** 2, 0.0))),
+        cp=100.0 * n_cp / n,
+        abs_rel=s_rel / n,
+        sq_rel=s_rel_abs / n,
+        rmse=float(np.sqrt(s_abs2 / n)),
+        rmse_log=float(np.sqrt(mean_z2)),
+        **{f"delta{k}": c / n for k, c in zip((1, 2, 3), n_delta)},
+    )
+    return out
+
+
+def _metric_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None, min_depth: float,
+                 max_depth: float) -> tuple[float, ...]:
+    """What `depth_metrics` needs, in numpy (the compiled `metric_sums` gives the same): n_gt, n,
+    the sums of rel, rel / d, z, z^2, rel < CP, rel |d - g|, (d - g)^2 and the counts of |z| below
+    1, 2, 3 x log 1.25 over the n scored pixels (rel = |d - g| / g, z = log(d / g))."""
+    if valid is None:
+        gt_ok = valid_gt_mask(gt, min_depth, max_depth)
+    else:
+        with np.errstate(invalid="ignore"):
+            gt_ok = valid & np.isfinite(gt) & (gt > 0)
+    both = gt_ok & valid_pred_mask(pred)
+    n_gt, n = int(gt_ok.sum()), int(both.sum())
+    if n == 0:
+        return (n_gt, 0) + (0.0,) * 10
     d, g = pred[both], gt[both]
-    # each quantity once, in as few passes as the formulas allow (equal to the textbook forms to
-    # float64 rounding): |1/d - 1/g| = rel / d, (d - g)^2 / g = rel |d - g|, max(d/g, g/d) < t
-    # <=> |z| < log t, with z = log(d / g). No np.dot: its BLAS threads would compete with inference.
+    # |1/d - 1/g| = rel / d, (d - g)^2 / g = rel |d - g|, max(d/g, g/d) < t <=> |z| < log t.
+    # No np.dot: its BLAS threads would compete with inference.
     abs_err = np.abs(d - g)
     rel = abs_err / g
     z = np.log(d / g)
     abs_z = np.abs(z)
-    mean_z2 = float(np.mean(z * z))
-    out.update(
-        l1_rel=float(rel.mean()),
-        l1_inv=float((rel / d).mean()),
-        sc_inv=float(np.sqrt(max(mean_z2 - float(z.mean()) ** 2, 0.0))),
-        cp=100.0 * np.count_nonzero(rel < CP_THRESHOLD) / n,
-        abs_rel=float(rel.mean()),
-        sq_rel=float(np.mean(rel * abs_err)),
-        rmse=float(np.sqrt(np.mean(abs_err * abs_err))),
-        rmse_log=float(np.sqrt(mean_z2)),
-        **{f"delta{k}": np.count_nonzero(abs_z < k * _LOG_DELTA) / n for k in (1, 2, 3)},
-    )
-    return out
+    return (n_gt, n, float(rel.sum()), float((rel / d).sum()), float(z.sum()), float((z * z).sum()),
+            int(np.count_nonzero(rel < CP_THRESHOLD)), float((rel * abs_err).sum()),
+            float((abs_err * abs_err).sum()),
+            *(int(np.count_nonzero(abs_z < k * _LOG_DELTA)) for k in (1, 2, 3)))
 
 
 def mean_metrics(frames: Iterable[Mapping[str, float]]) -> dict[str, float]:

@@ -8,9 +8,18 @@ import cv2
 import numpy as np
 import pytest
 
-from mvdepth_cli import depth_io
+from mvdepth_cli import depth_io, native
 from mvdepth_cli.depth_io import ConversionWarning
 from mvdepth_cli.errors import MvdepthError
+
+
+@pytest.fixture(params=["native", "numpy"])
+def backend(request: pytest.FixtureRequest) -> str:
+    """Runs a test with the compiled kernels and with the numpy code they replace."""
+    if request.param == "native" and not native.available():
+        pytest.skip("the compiled kernels were not built")
+    with native.using(request.param == "native"):
+        yield request.param
 
 
 def _one_line(err: BaseException, path: Path) -> str:
@@ -94,8 +103,9 @@ def test_read_exr_corrupt(tmp_path: Path) -> None:
     _one_line(info.value, path)
 
 
-def test_depth_png_codes_invalid_and_overflow(tmp_path: Path) -> None:
-    depth = np.array([[1.0, 0.0, np.nan, -2.0], [np.inf, 13.107, 13.108, 1e-5]])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_depth_png_codes_invalid_and_overflow(tmp_path: Path, backend: str, dtype: type) -> None:
+    depth = np.array([[1.0, 0.0, np.nan, -2.0], [np.inf, 13.107, 13.108, 1e-5]], dtype)
     n_unfit = depth_io.write_depth_png(tmp_path / "d.png", depth, scale=5000.0)
     codes = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
     assert codes.dtype == np.uint16
@@ -160,7 +170,7 @@ def test_colorize_and_preview(tmp_path: Path) -> None:
     assert preview.shape == (2, 2, 3) and preview[0, 0].tolist() == [0, 0, 0]
 
 
-def test_preview_is_a_palette_png_of_255_turbo_levels_and_black(tmp_path: Path) -> None:
+def test_preview_is_a_palette_png_of_255_turbo_levels_and_black(tmp_path: Path, backend: str) -> None:
     inv = np.array([[0.0, 0.2, 1.0], [3.0, np.nan, -1.0]], np.float32)
     # level = round(254 v), clipped to 0-254 (3.0 is above vmax); invalid (nan, <= 0) -> 255 = black
     assert depth_io.preview_levels(inv, vmin=0.0, vmax=1.0).tolist() == [[255, 51, 254], [254, 255, 255]]
@@ -180,6 +190,35 @@ def test_preview_is_a_palette_png_of_255_turbo_levels_and_black(tmp_path: Path) 
     image = pytest.importorskip("PIL.Image")  # a second decoder agrees, where installed
     with image.open(tmp_path / "big.png") as im:
         assert im.mode == "P" and np.array_equal(np.asarray(im.convert("RGB")), colours[levels])
+
+
+def test_compiled_depth_conversions_equal_numpy_bit_for_bit() -> None:
+    if not native.available():
+        pytest.skip("the compiled kernels were not built")
+    rng = np.random.default_rng(0)
+    inv = rng.uniform(-0.5, 3.0, (61, 83)).astype(np.float32)
+    inv[rng.random(inv.shape) < 0.05] = np.nan
+    inv[0, :5] = [np.inf, -np.inf, 1e-39, 0.0, 3e38]  # 1 / a subnormal overflows to inf: invalid
+    results = {}
+    for on in (True, False):
+        with native.using(on):
+            depth = depth_io.inverse_to_depth(inv)
+            results[on] = (depth, *depth_io.depth_to_uint16(depth, 5000.0), *depth_io.depth_to_uint16(depth, 1e5),
+                           depth_io.preview_levels(inv), depth_io.preview_levels(inv, 0.2, 1.7))
+    for a, b in zip(results[True], results[False]):
+        assert np.array_equal(a, b) and np.asarray(a).dtype == np.asarray(b).dtype
+    assert results[True][0][0, :5].tolist() == [0.0, 0.0, 0.0, 0.0, 1 / np.float32(3e38)]
+    with native.using(True):
+        kernels = native.kernels()
+    for n in (1, 2, 3, 10, 101, 5000):  # the preview's range: np.percentile's numbers exactly, ties included
+        x = np.round(rng.uniform(-1.0, 3.0, n), 1).astype(np.float32)
+        x[rng.random(n) < 0.1] = np.nan
+        positive = x[np.isfinite(x) & (x > 0)].astype(np.float64)
+        count, lo, hi = kernels.positive_percentiles(x, n, 1.0, 99.0)
+        assert count == positive.size
+        if count:
+            assert [lo, hi] == np.percentile(positive, [1.0, 99.0]).tolist()
+    assert results[True][4] > 0  # some depths were too far for uint16 at scale 1e5
 
 
 def test_write_ply_binary(tmp_path: Path) -> None:

@@ -6,9 +6,36 @@ import math
 import numpy as np
 import pytest
 
+from mvdepth_cli import native
 from mvdepth_cli.metrics import FRAME_KEYS, SUMMARY_KEYS, depth_metrics, mean_metrics
 
 LN2 = math.log(2.0)
+
+
+@pytest.fixture(autouse=True, params=["native", "numpy"])
+def backend(request: pytest.FixtureRequest) -> str:
+    """Every test runs with the compiled `metric_sums` and with its numpy fallback."""
+    if request.param == "native" and not native.available():
+        pytest.skip("the compiled kernels were not built")
+    with native.using(request.param == "native"):
+        yield request.param
+
+
+def test_compiled_and_numpy_metrics_agree_to_float64_rounding(backend: str) -> None:
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(0.05, 60.0, (37, 53))
+    gt[rng.random(gt.shape) < 0.2] = 0.0
+    gt[0, :3] = [np.nan, np.inf, 50.0]  # 50 m itself is outside (0.1, 50)
+    pred = gt * rng.lognormal(0.0, 0.3, gt.shape)
+    pred[rng.random(gt.shape) < 0.1] = 0.0
+    pred[1, :2] = [np.inf, -1.0]
+    for p, g in ((pred, gt), (pred.astype(np.float32), gt.astype(np.float32)), (pred[0], gt[0])):
+        m = depth_metrics(p, g)
+        with native.using(False):
+            expected = depth_metrics(p, g)
+        assert m["n_pixels"] == expected["n_pixels"] > 0 and m["density"] == expected["density"]
+        for key in FRAME_KEYS:
+            assert m[key] == pytest.approx(expected[key], rel=1e-12), key
 
 
 def test_all_metrics_hand_computed() -> None:
