@@ -178,7 +178,9 @@ class Predictor:
         self.net_width, self.net_height = w, h
         self.traced = False
         if self.model is not None and trace and not compile and self.device.type == "cpu":
-            shapes = ((1, 3, h, w), (1, self.settings.n_planes, h, w))
+            # traced at the smallest size the network takes (32 x 32: cheap, ~0.1 s even for the full
+            # model): the graph has no sizes in it (upsampling by factors) and runs at any
+            shapes = ((1, 3, 32, 32), (1, self.settings.n_planes, 32, 32))
             inputs = [torch.zeros(s, dtype=self.dtype).contiguous(memory_format=torch.channels_last) for s in shapes]
             graph = trace_network(self.model, *inputs)
             self._net, self.traced = (graph, True) if graph is not None else (self._net, False)

@@ -142,11 +142,12 @@ def test_traced_network_gives_the_eager_modules_numbers_bit_for_bit(tiny_weights
     a = traced.predict(ref, meas, K, world_T_ref, poses)
     b = eager.predict(ref, meas, K, world_T_ref, poses)
     assert np.array_equal(a, b)
-    g = torch.Generator().manual_seed(3)  # all four scales, on inputs other than the trace's zeros
-    x = torch.randn(1, 3, 96, 128, generator=g).to(traced.dtype).contiguous(memory_format=torch.channels_last)
-    c = (3 * torch.rand(1, 64, 96, 128, generator=g)).to(traced.dtype).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode():
-        assert all(torch.equal(u, v) for u, v in zip(traced._net(x, c), eager._net(x, c)))
+    g = torch.Generator().manual_seed(3)  # all four scales, at sizes other than the trace's 32 x 32 zeros
+    for h, w in ((96, 128), (64, 160)):
+        x = torch.randn(1, 3, h, w, generator=g).to(traced.dtype).contiguous(memory_format=torch.channels_last)
+        c = (3 * torch.rand(1, 64, h, w, generator=g)).to(traced.dtype).contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            assert all(torch.equal(u, v) for u, v in zip(traced._net(x, c), eager._net(x, c)))
 
 
 def test_predictor_runs_eagerly_where_tracing_fails(tiny_weights, monkeypatch):
