@@ -95,6 +95,21 @@ def test_exr_round_trip_and_channels(tmp_path: Path) -> None:
         depth_io.read_exr(tmp_path / "z.exr", channel="Y")
 
 
+@pytest.mark.parametrize("shape, channel", [((3, 4), "Y"), ((256, 320), "Y"), ((1, 1), "Y"), ((7, 301), "depth")])
+def test_exr_bytes_are_what_the_openexr_library_writes(tmp_path: Path, shape: tuple[int, int], channel: str) -> None:
+    import OpenEXR
+
+    pixels = np.random.default_rng(0).normal(size=shape).astype(np.float32)
+    pixels.flat[0], pixels.flat[-1] = np.nan, np.inf
+    header = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {channel: pixels}) as exr:
+        exr.write(str(tmp_path / "library.exr"))
+    assert depth_io.exr_bytes(pixels, channel) == (tmp_path / "library.exr").read_bytes()
+    assert depth_io.exr_bytes(pixels.astype(np.float64)[:, ::1], channel) == depth_io.exr_bytes(pixels, channel)
+    with pytest.raises(ValueError, match="empty"):
+        depth_io.exr_bytes(np.zeros((0, 4), np.float32))
+
+
 def test_read_exr_corrupt(tmp_path: Path) -> None:
     path = tmp_path / "x.exr"
     path.write_bytes(b"\x76\x2f\x31\x01 garbage")
