@@ -15,7 +15,7 @@ import struct
 import tempfile
 import warnings
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -37,24 +37,29 @@ class ConversionWarning(MvdepthWarning):
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; rename it to `path` on success, remove it on any error.
-
-    Failures (OS errors such as a full disk or a read-only folder, encoder errors) become one
-    `MvdepthError` naming `path`.
-    """
-    path = Path(path)
+def _staged(path: Path, keep_open: bool) -> Iterator[tuple[Path, int | None]]:
+    """A temporary file beside `path` -> (its path, its open descriptor if keep_open); renamed to
+    `path` on success, removed on any error, which becomes one `MvdepthError` naming `path`."""
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as e:
         raise file_error(path, f"cannot write: {e.strerror or e}") from None
-    os.close(fd)
     tmp = Path(tmp_name)
     try:
-        yield tmp
-        os.chmod(tmp, FILE_MODE)  # mkstemp makes 0600; outputs get the usual permissions
+        if not keep_open:
+            os.close(fd)
+        yield tmp, (fd if keep_open else None)
+        if keep_open:
+            os.fchmod(fd, FILE_MODE)  # mkstemp makes 0600; outputs get the usual permissions
+            os.close(fd)
+            keep_open = False
+        else:
+            os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException as e:
+        if keep_open:
+            with contextlib.suppress(OSError):
+                os.close(fd)
         with contextlib.suppress(OSError):
             tmp.unlink()
         if isinstance(e, MvdepthError) or not isinstance(e, Exception):
@@ -63,15 +68,33 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise file_error(path, f"cannot write: {detail}") from e
 
 
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; rename it to `path` on success, remove it on any error.
+
+    Failures (OS errors such as a full disk or a read-only folder, encoder errors) become one
+    `MvdepthError` naming `path`.
+    """
+    with _staged(Path(path), keep_open=False) as (tmp, _):
+        yield tmp
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
 def _one_line(e: BaseException) -> str:
     """A library's exception text on one line (some span several)."""
     return " ".join(str(e).split()) or type(e).__name__
 
 
-def write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to `path` atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+def write_bytes(path: str | Path, data: bytes | Callable[[], bytes]) -> None:
+    """Write `data` (or what the callable returns: its errors name `path` too) to `path` atomically,
+    through the temporary file's own descriptor (a third of `atomic_path`'s system-call time)."""
+    with _staged(Path(path), keep_open=True) as (_, fd):
+        _write_all(fd, data() if callable(data) else data)
 
 
 def write_text(path: str | Path, text: str) -> None:
@@ -139,8 +162,7 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 def _write_png(path: str | Path, image: np.ndarray) -> None:
     """Write an image in OpenCV's layout (BGR colour, or one channel) as PNG, atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(_encode(".png", image))
+    write_bytes(path, lambda: _encode(".png", image))
 
 
 def write_png_rgb(path: str | Path, rgb: np.ndarray) -> None:
