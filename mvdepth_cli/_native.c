@@ -405,10 +405,10 @@ HOT static void preview_levels(const float *restrict inv, float low, float scale
 
 /* The sums `metrics.depth_metrics` needs, over pixels with min < g < max (finite) and finite
  * d > 0: out = n_gt, n, sum rel, sum rel / d, sum z, sum z^2, count rel < cp, sum rel |d - g|,
- * sum (d - g)^2, count |z| < k log_delta (k = 1, 2, 3); rel = |d - g| / g, z = log(d / g).
+ * sum (d - g)^2, count max(d/g, g/d) < delta^k (k = 1, 2, 3); rel = |d - g| / g, z = log(d / g).
  * Sums per row, then over rows (float64). */
 static void metric_sums(const double *pred, const double *gt, size_t h, size_t w, double min_depth, double max_depth,
-                        double cp, double log_delta, double *out) {
+                        double cp, double delta, double *out) {
     double total[12] = {0};
     for (size_t y = 0; y < h; y++) {
         double row[12] = {0};
@@ -417,7 +417,8 @@ static void metric_sums(const double *pred, const double *gt, size_t h, size_t w
             if (!(isfinite(g) && g > min_depth && g < max_depth)) continue;
             row[0] += 1.0;
             if (!(isfinite(d) && d > 0.0)) continue;
-            const double abs_err = fabs(d - g), rel = abs_err / g, z = log(d / g), abs_z = fabs(z);
+            const double abs_err = fabs(d - g), rel = abs_err / g, z = log(d / g);
+            const double up = d / g, down = g / d, ratio = up > down ? up : down;
             row[1] += 1.0;
             row[2] += rel;
             row[3] += rel / d;
@@ -426,9 +427,9 @@ static void metric_sums(const double *pred, const double *gt, size_t h, size_t w
             row[6] += rel < cp;
             row[7] += rel * abs_err;
             row[8] += abs_err * abs_err;
-            row[9] += abs_z < log_delta;
-            row[10] += abs_z < 2.0 * log_delta;
-            row[11] += abs_z < 3.0 * log_delta;
+            row[9] += ratio < delta;
+            row[10] += ratio < delta * delta;
+            row[11] += ratio < delta * delta * delta;
         }
         for (int k = 0; k < 12; k++) total[k] += row[k];
     }
@@ -722,16 +723,16 @@ static PyObject *py_preview_levels(PyObject *self, PyObject *args) {
 static PyObject *py_metric_sums(PyObject *self, PyObject *args) {
     Py_buffer pred, gt;
     Py_ssize_t h, w;
-    double min_depth, max_depth, cp, log_delta, out[12];
+    double min_depth, max_depth, cp, delta, out[12];
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*nndddd", &pred, &gt, &h, &w, &min_depth, &max_depth, &cp, &log_delta)) return NULL;
+    if (!PyArg_ParseTuple(args, "y*y*nndddd", &pred, &gt, &h, &w, &min_depth, &max_depth, &cp, &delta)) return NULL;
     int rc = 0;
     if (h < 0 || w < 0 || check_len(&pred, (size_t)h * w, 8, "pred") || check_len(&gt, (size_t)h * w, 8, "gt")) {
         if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "metric_sums: bad size");
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
-        metric_sums(pred.buf, gt.buf, (size_t)h, (size_t)w, min_depth, max_depth, cp, log_delta, out);
+        metric_sums(pred.buf, gt.buf, (size_t)h, (size_t)w, min_depth, max_depth, cp, delta, out);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&pred);
@@ -782,7 +783,7 @@ static PyMethodDef methods[] = {
     {"positive_percentiles", py_positive_percentiles, METH_VARARGS,
      "positive_percentiles(x, n, q_lo, q_hi) -> (count, lo, hi): np.percentile of the finite x > 0"},
     {"metric_sums", py_metric_sums, METH_VARARGS,
-     "metric_sums(pred, gt, h, w, min, max, cp, log_delta) -> 12 sums of depth_metrics"},
+     "metric_sums(pred, gt, h, w, min, max, cp, delta) -> 12 sums of depth_metrics"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -31,7 +31,7 @@ from . import native
 MIN_DEPTH_M = 0.1
 MAX_DEPTH_M = 50.0
 CP_THRESHOLD = 0.10
-_LOG_DELTA = float(np.log(1.25))  # delta_k: max(d/g, g/d) < 1.25^k
+DELTA = 1.25  # delta_k: max(d/g, g/d) < 1.25^k
 
 ERROR_KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "abs_rel", "sq_rel", "rmse", "rmse_log",
               "delta1", "delta2", "delta3")
@@ -73,7 +73,7 @@ def depth_metrics(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarra
     if valid is None and kernels is not None:  # one pass, same sums to float64 rounding
         rows = gt.shape[0] if gt.ndim == 2 else 1
         sums = kernels.metric_sums(np.ascontiguousarray(pred), np.ascontiguousarray(gt), rows,
-                                   gt.size // max(rows, 1), float(min_depth), float(max_depth), CP_THRESHOLD, _LOG_DELTA)
+                                   gt.size // max(rows, 1), float(min_depth), float(max_depth), CP_THRESHOLD, DELTA)
     else:
         sums = _metric_sums(pred, gt, valid, min_depth, max_depth)
     n_gt, n = int(sums[0]), int(sums[1])
@@ -101,8 +101,9 @@ def depth_metrics(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarra
 def _metric_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None, min_depth: float,
                  max_depth: float) -> tuple[float, ...]:
     """What `depth_metrics` needs, in numpy (the compiled `metric_sums` gives the same): n_gt, n,
-    the sums of rel, rel / d, z, z^2, rel < CP, rel |d - g|, (d - g)^2 and the counts of |z| below
-    1, 2, 3 x log 1.25 over the n scored pixels (rel = |d - g| / g, z = log(d / g))."""
+    the sums of rel, rel / d, z, z^2, rel < CP, rel |d - g|, (d - g)^2 and the counts of
+    max(d/g, g/d) below 1.25, 1.25^2, 1.25^3 over the n scored pixels (rel = |d - g| / g,
+    z = log(d / g))."""
     if valid is None:
         gt_ok = valid_gt_mask(gt, min_depth, max_depth)
     else:
@@ -113,16 +114,16 @@ def _metric_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None, min
     if n == 0:
         return (n_gt, 0) + (0.0,) * 10
     d, g = pred[both], gt[both]
-    # |1/d - 1/g| = rel / d, (d - g)^2 / g = rel |d - g|, max(d/g, g/d) < t <=> |z| < log t.
-    # No np.dot: its BLAS threads would compete with inference.
+    # |1/d - 1/g| = rel / d, (d - g)^2 / g = rel |d - g|. No np.dot: its BLAS threads would compete
+    # with inference.
     abs_err = np.abs(d - g)
     rel = abs_err / g
     z = np.log(d / g)
-    abs_z = np.abs(z)
+    ratio = np.maximum(d / g, g / d)
     return (n_gt, n, float(rel.sum()), float((rel / d).sum()), float(z.sum()), float((z * z).sum()),
             int(np.count_nonzero(rel < CP_THRESHOLD)), float((rel * abs_err).sum()),
             float((abs_err * abs_err).sum()),
-            *(int(np.count_nonzero(abs_z < k * _LOG_DELTA)) for k in (1, 2, 3)))
+            *(int(np.count_nonzero(ratio < DELTA**k)) for k in (1, 2, 3)))
 
 
 def mean_metrics(frames: Iterable[Mapping[str, float]]) -> dict[str, float]:

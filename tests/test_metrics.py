@@ -82,6 +82,12 @@ def test_delta_thresholds_both_directions() -> None:
     assert m["delta3"] == pytest.approx(4 / 5)  # 1.25^3 = 1.953125
 
 
+def test_delta_is_strict_at_exactly_1_25() -> None:
+    # 5/4 and 4/5 are exactly 1.25 away (not counted, as max(d/g, g/d) < 1.25 says); 4.999/4 is not
+    m = depth_metrics(np.array([[5.0, 4.0, 4.999]]), np.array([[4.0, 5.0, 4.0]]))
+    assert m["delta1"] == pytest.approx(1 / 3) and m["delta2"] == m["delta3"] == 1.0
+
+
 def test_invalid_ground_truth_excluded() -> None:
     gt = np.array([0.0, np.nan, np.inf, -1.0, 0.05, 60.0, 0.1, 50.0, 2.0])
     pred = np.full(gt.shape, 4.0)
