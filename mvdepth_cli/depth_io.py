@@ -405,8 +405,9 @@ def robust_range(values: np.ndarray, valid: np.ndarray | None = None,
 
 # The preview's palette: 255 levels of turbo (near = red, far = blue) and black (invalid) as index 255.
 _PREVIEW_LEVELS = 255
-_PREVIEW_PALETTE = np.vstack([cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
-                              [np.rint(np.linspace(0, 255, _PREVIEW_LEVELS)).astype(int)], [[0, 0, 0]]]).astype(np.uint8)
+_TURBO_RGB = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
+_PREVIEW_PALETTE = np.vstack([_TURBO_RGB[np.rint(np.linspace(0, 255, _PREVIEW_LEVELS)).astype(int)],
+                              [[0, 0, 0]]]).astype(np.uint8)
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:

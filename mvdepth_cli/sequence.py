@@ -12,11 +12,12 @@ Before anything is written, the header of every image and depth file the run rea
 of the sequence beyond the reader's frame list: a background thread (`sequence_stream.Prefetcher`)
 reads at most `QUEUE_SIZE` frames ahead of inference, `workers` frames are predicted at once
 (`sequence_stream.FrameWorkers`; at most one more waits for a worker) and settled in frame order,
-only the images of measurement frames still to be used are held, frames.csv rows and world points are streamed to hidden temporary files,
-and a frame's metrics are 13 numbers. Resume: a frame whose files all exist (each is written
-atomically) is not predicted again; its metrics and points are recomputed from its EXR, so the final
-files equal an uninterrupted run's. `RUN_STATE` records the settings and model the frame files come
-from, so a run with others recomputes them; temporary files of a killed run are removed.
+only the images of measurement frames still to be used are held, frames.csv rows and world points
+are streamed to hidden temporary files, and a frame's metrics are 13 numbers. Resume: a frame
+whose files all exist (each is written atomically) is not predicted again; its metrics and points
+are recomputed from its EXR, so the final files equal an uninterrupted run's. `RUN_STATE` records
+the settings and model the frame files come from, so a run with others recomputes them; temporary
+files of a killed run are removed.
 """
 from __future__ import annotations
 
@@ -318,8 +319,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     rows: StagedCsv | None = None
     world: PlyStream | None = None
     n_workers, threads_each = plan_workers(predictor.device, workers)
-    pool = FrameWorkers(n_workers, threads_each)
     writer = Writer()
+    pool = FrameWorkers(n_workers, threads_each)  # from here on, `finally` restores torch's threads
     clipped: list[str] = []  # frames whose depth PNG has pixels too far for uint16 (from the writer)
 
     def settle() -> None:
