@@ -503,6 +503,13 @@ static int check_len(const Py_buffer *buf, size_t floats, size_t item, const cha
     return 0;
 }
 
+/* 0 where every count is >= 0; else -1 with a ValueError naming the function. */
+static int check_counts(const char *name, Py_ssize_t a, Py_ssize_t b) {
+    if (a >= 0 && b >= 0) return 0;
+    PyErr_Format(PyExc_ValueError, "%s: negative size", name);
+    return -1;
+}
+
 /* A glue function's return: None (rc 0), MemoryError (rc -1), or the error already set (rc -2). */
 static PyObject *result(int rc) {
     if (rc == -1) return PyErr_NoMemory();
@@ -665,8 +672,8 @@ static PyObject *py_inverse_to_depth(PyObject *self, PyObject *args) {
     (void)self;
     if (!PyArg_ParseTuple(args, "y*w*n", &inv, &depth, &n)) return NULL;
     int rc = 0;
-    if (n < 0 || check_len(&inv, (size_t)n, 4, "inv") || check_len(&depth, (size_t)n, 4, "depth")) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "inverse_to_depth: bad size");
+    if (check_counts("inverse_to_depth", n, 0) || check_len(&inv, (size_t)n, 4, "inv") ||
+        check_len(&depth, (size_t)n, 4, "depth")) {
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
@@ -686,8 +693,8 @@ static PyObject *py_depth_codes(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "y*w*nd", &depth, &code, &n, &scale)) return NULL;
     size_t unfit = 0;
     int rc = 0;
-    if (n < 0 || check_len(&depth, (size_t)n, 4, "depth") || check_len(&code, (size_t)n, 2, "code")) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "depth_codes: bad size");
+    if (check_counts("depth_codes", n, 0) || check_len(&depth, (size_t)n, 4, "depth") ||
+        check_len(&code, (size_t)n, 2, "code")) {
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
@@ -707,8 +714,11 @@ static PyObject *py_preview_levels(PyObject *self, PyObject *args) {
     (void)self;
     if (!PyArg_ParseTuple(args, "y*w*nffi", &inv, &level, &n, &low, &scale, &top)) return NULL;
     int rc = 0;
-    if (n < 0 || top < 0 || top > 254 || check_len(&inv, (size_t)n, 4, "inv") || check_len(&level, (size_t)n, 1, "level")) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "preview_levels: bad size or top level");
+    if (top < 0 || top > 254) {
+        PyErr_SetString(PyExc_ValueError, "preview_levels: the top level must be 0-254 (top + 1 marks invalid)");
+        rc = -2;
+    } else if (check_counts("preview_levels", n, 0) || check_len(&inv, (size_t)n, 4, "inv") ||
+               check_len(&level, (size_t)n, 1, "level")) {
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
@@ -727,8 +737,8 @@ static PyObject *py_metric_sums(PyObject *self, PyObject *args) {
     (void)self;
     if (!PyArg_ParseTuple(args, "y*y*nndddd", &pred, &gt, &h, &w, &min_depth, &max_depth, &cp, &delta)) return NULL;
     int rc = 0;
-    if (h < 0 || w < 0 || check_len(&pred, (size_t)h * w, 8, "pred") || check_len(&gt, (size_t)h * w, 8, "gt")) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "metric_sums: bad size");
+    if (check_counts("metric_sums", h, w) || check_len(&pred, (size_t)h * w, 8, "pred") ||
+        check_len(&gt, (size_t)h * w, 8, "gt")) {
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
@@ -751,8 +761,10 @@ static PyObject *py_positive_percentiles(PyObject *self, PyObject *args) {
     size_t m = 0;
     int rc = 0;
     double *buf = NULL;
-    if (n < 0 || !(q_lo >= 0.0 && q_lo <= 100.0 && q_hi >= 0.0 && q_hi <= 100.0) || check_len(&x, (size_t)n, 4, "x")) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "positive_percentiles: bad size or percentile");
+    if (!(q_lo >= 0.0 && q_lo <= 100.0 && q_hi >= 0.0 && q_hi <= 100.0)) {
+        PyErr_SetString(PyExc_ValueError, "positive_percentiles: percentiles must be 0-100");
+        rc = -2;
+    } else if (check_counts("positive_percentiles", n, 0) || check_len(&x, (size_t)n, 4, "x")) {
         rc = -2;
     } else if ((buf = malloc(sizeof(double) * (n > 0 ? (size_t)n : 1))) == NULL) {
         rc = -1;

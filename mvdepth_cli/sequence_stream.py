@@ -145,7 +145,6 @@ class FrameWorkers:
     count, torch's intra-op threads (process-wide) are set to it until `close`, which restores them."""
 
     def __init__(self, workers: int, threads: int | None) -> None:
-        self.workers, self.threads = workers, threads
         self._torch_threads = torch.get_num_threads()
         if threads is not None:
             torch.set_num_threads(threads)
