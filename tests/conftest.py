@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mvdepth_cli import native
 from mvdepth_cli.geometry import make_K, plane_homographies, pose_from_tq, relative_pose
 
 
@@ -65,3 +66,12 @@ def tiny_weights(tmp_path: Path) -> Path:
     torch.manual_seed(0)
     settings = ModelSettings(width=0.0625, net_width_px=128, net_height_px=96)
     return save_model(tmp_path / "tiny.safetensors", MVDepthNet(64, 0.0625), settings)
+
+
+@pytest.fixture(params=["native", "fallback"])
+def backend(request: pytest.FixtureRequest) -> str:
+    """Runs a test with the compiled kernels and with the numpy / torch code they replace."""
+    if request.param == "native" and not native.available():
+        pytest.skip("the compiled kernels were not built")
+    with native.using(request.param == "native"):
+        yield request.param

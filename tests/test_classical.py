@@ -14,12 +14,7 @@ from mvdepth_cli import classical, geometry, native
 PLANES_64 = geometry.inverse_depth_planes(64, 0.5, 50.0)
 
 
-@pytest.fixture(autouse=True, params=["native", "torch"])
-def backend(request: pytest.FixtureRequest) -> str:
-    if request.param == "native" and not native.available():
-        pytest.skip("the compiled kernels were not built")
-    with native.using(request.param == "native"):
-        yield request.param
+pytestmark = pytest.mark.usefixtures("backend")  # conftest's: compiled kernels, then the torch code
 
 
 @pytest.mark.parametrize("shape", [(64, 23, 37), (13, 9, 21), (5, 4, 17), (1, 3, 3), (1030, 3, 4)])

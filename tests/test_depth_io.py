@@ -13,15 +13,6 @@ from mvdepth_cli.depth_io import ConversionWarning
 from mvdepth_cli.errors import MvdepthError
 
 
-@pytest.fixture(params=["native", "numpy"])
-def backend(request: pytest.FixtureRequest) -> str:
-    """Runs a test with the compiled kernels and with the numpy code they replace."""
-    if request.param == "native" and not native.available():
-        pytest.skip("the compiled kernels were not built")
-    with native.using(request.param == "native"):
-        yield request.param
-
-
 def _one_line(err: BaseException, path: Path) -> str:
     msg = str(err)
     assert "\n" not in msg and str(path) in msg

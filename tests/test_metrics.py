@@ -12,13 +12,7 @@ from mvdepth_cli.metrics import FRAME_KEYS, SUMMARY_KEYS, depth_metrics, mean_me
 LN2 = math.log(2.0)
 
 
-@pytest.fixture(autouse=True, params=["native", "numpy"])
-def backend(request: pytest.FixtureRequest) -> str:
-    """Every test runs with the compiled `metric_sums` and with its numpy fallback."""
-    if request.param == "native" and not native.available():
-        pytest.skip("the compiled kernels were not built")
-    with native.using(request.param == "native"):
-        yield request.param
+pytestmark = pytest.mark.usefixtures("backend")  # every test: compiled `metric_sums` and its numpy fallback
 
 
 def test_compiled_and_numpy_metrics_agree_to_float64_rounding(backend: str) -> None:
