@@ -399,8 +399,22 @@ def robust_range(values: np.ndarray, valid: np.ndarray | None = None,
     ok = np.isfinite(values) if valid is None else (np.isfinite(values) & valid)
     if not ok.any():
         return 0.0, 1.0
-    low, high = np.percentile(values[ok], percentiles)
+    return _spread(*np.percentile(values[ok], percentiles))
+
+
+def _spread(low: float, high: float) -> tuple[float, float]:
+    """A range of at least 1e-6 (a flat map still maps to one colour, without dividing by zero)."""
     return float(low), float(max(high, low + 1e-6))
+
+
+def _positive_range(inv_hw: np.ndarray) -> tuple[float, float]:
+    """`robust_range(inv, finite & > 0)` of float32 values: by the compiled kernel where it was built
+    (np.percentile's numbers exactly, one selection instead of a sort-based pass)."""
+    kernels = native.kernels()
+    if kernels is None:
+        return robust_range(inv_hw, np.isfinite(inv_hw) & (inv_hw > 0))
+    count, low, high = kernels.positive_percentiles(inv_hw, inv_hw.size, 1.0, 99.0)
+    return _spread(low, high) if count else (0.0, 1.0)
 
 
 # The preview's palette: 255 levels of turbo (near = red, far = blue) and black (invalid) as index 255.
@@ -434,19 +448,15 @@ def preview_levels(inv_depth_hw: np.ndarray, vmin: float | None = None, vmax: fl
     clipped to 0-254, 255 where invalid (not finite or <= 0). The range defaults to the 1st-99th
     percentile of the valid values."""
     inv = np.ascontiguousarray(inv_depth_hw, dtype=np.float32)
-    kernels = native.kernels()
-    if kernels is not None:  # the same range and levels: np.percentile's arithmetic, then one pass
-        count, low, high = kernels.positive_percentiles(inv, inv.size, 1.0, 99.0)
-        low, high = (low, max(high, low + 1e-6)) if count else (0.0, 1.0)
-    else:
-        valid = np.isfinite(inv) & (inv > 0)
-        low, high = robust_range(inv, valid)
-    low, high = (low if vmin is None else float(vmin)), (high if vmax is None else float(vmax))
+    auto = _positive_range(inv) if vmin is None or vmax is None else None  # not computed when both are given
+    low = float(vmin) if vmin is not None else auto[0]
+    high = float(vmax) if vmax is not None else auto[1]
     low32, scale32 = np.float32(low), np.float32((_PREVIEW_LEVELS - 1) / max(high - low, 1e-12))
-    if kernels is not None:
+    if (kernels := native.kernels()) is not None:  # one pass, the same float32 arithmetic
         levels = np.empty(inv.shape, np.uint8)
         kernels.preview_levels(inv, levels, inv.size, float(low32), float(scale32), _PREVIEW_LEVELS - 1)
         return levels
+    valid = np.isfinite(inv) & (inv > 0)
     shifted = np.where(valid, inv, low32) - low32
     np.clip(shifted, 0.0, None, out=shifted)
     with np.errstate(over="ignore"):  # a huge inverse depth: inf, clipped to the top level
