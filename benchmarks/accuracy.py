@@ -1,17 +1,26 @@
 #!/usr/bin/env python
-"""Accuracy on the real evaluation sequences (protocol of shared/data/README.md).
+"""Accuracy on the real evaluation data and on generated scenes (protocol of shared/data/README.md).
 
-Rows: the default model (fp32 and bf16), the planesweep and sgm methods, the authors' checkpoint
-if --authors is given, and the per-frame median-depth oracle for orientation. Prints one table and
-writes JSON. These sequences are for measuring only: never train or tune on them.
+Data: the HoloLens and 7-Scenes sequences, the six Middlebury pairs of `middlebury-dev` (left
+reference, right measurement, per-image K), and two generated benchmarks of `--scenes` scenes from
+seeds no training run or model choice sees (40,000,000 on; 320x256, two measurement frames): the
+ordinary one (sensor noise, blur, vignetting, exposure changes as in training) and a clean one
+(the same scenes and cameras rendered without any of them: where SGM is at its best).
+
+Rows: every method over the same cost volume (the default model alone, the hybrid, planesweep,
+SGM; bf16 where this CPU computes it natively), the authors' checkpoint if --authors is given, and
+the per-frame median-depth oracle for orientation. Columns: the paper's metrics, the usual ones,
+and C.P. away from depth edges (more than 3 px from a ground-truth inverse-depth step of over 5 %).
+The real data is for measuring only: never train or tune on it.
 
     python benchmarks/accuracy.py [--data ../shared/data] [--weights W] [--authors opensource_model.pth.tar]
-                                  [--json benchmarks/results/accuracy.json]
+                                  [--scenes 200] [--only NAME,...] [--json benchmarks/results/accuracy.json]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import platform
 import sys
 import time
 from pathlib import Path
@@ -20,17 +29,32 @@ import numpy as np
 import torch
 
 from mvdepth_cli.datasets import open_sequence
+from mvdepth_cli.datasets.middlebury import read_pairs
 from mvdepth_cli.geometry import make_K
 from mvdepth_cli.predictor import Predictor
-from mvdepth_cli.protocol import evaluate_protocol
+from mvdepth_cli.protocol import ProtocolResult, View, evaluate_protocol, evaluate_views, score_frame
+from mvdepth_cli.metrics import mean_metrics
+from mvdepth_cli.synthetic import SceneGenerator
 
-KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "cp_off_edges", "abs_rel", "rmse", "delta1")
 # 7-Scenes colour is not registered to its depth camera (f = 585): photometric methods use f = 525,
 # as DeepVideoMVS does.
 SEVEN_SCENES_COLOUR_K = make_K(525.0, 525.0, 320.0, 240.0)
+BENCHMARK_SEED = 40_000_000  # generated benchmarks; model choice uses 20,000,000+ / 30,000,000+
 
 
-def sequences(data: Path):
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def datasets(data: Path, n_scenes: int):
+    """(name, Sequence or list of View) for each data set present."""
     holo = data / "hololens-000"
     if holo.exists():
         yield "hololens-000", open_sequence(holo)
@@ -40,6 +64,29 @@ def sequences(data: Path):
         for f in seq.frames:
             f.K = SEVEN_SCENES_COLOUR_K.copy()
         yield "7scenes-0-119 (f=525)", seq
+    midd = data / "middlebury-dev"
+    if midd.exists():
+        yield "middlebury-dev", [View(p.name, p.ref_rgb, [p.meas_rgb], [p.K_ref, p.K_meas], p.world_T_ref,
+                                      [p.world_T_meas], p.depth_m) for p in read_pairs(midd)]
+    for clean in (False, True):
+        if n_scenes <= 0:
+            continue
+        gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=clean)
+        views = []
+        for k in range(n_scenes):
+            s = gen.sample(BENCHMARK_SEED + k)
+            views.append(View(f"seed-{BENCHMARK_SEED + k}", s.ref_rgb, list(s.meas_rgbs), [s.K] * 3, s.world_T_ref,
+                              list(s.world_T_meas), s.depth_m))
+        yield f"generated-{'clean' if clean else 'ordinary'}", views
+
+
+def median_oracle(views: list[View]) -> ProtocolResult:
+    rows = []
+    for v in views:
+        valid = (v.depth_m > 0.1) & (v.depth_m < 50) & np.isfinite(v.depth_m)
+        inv = np.full(v.depth_m.shape, 1.0 / float(np.median(v.depth_m[valid])) if valid.any() else 1.0, np.float32)
+        rows.append({"frame": v.name, **score_frame(inv, v.depth_m)})
+    return ProtocolResult(mean_metrics(rows), rows, 0.0)
 
 
 def main() -> int:
@@ -48,7 +95,10 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
     ap.add_argument("--weights", type=Path, default=None, help="network weights (default: the shipped model)")
     ap.add_argument("--authors", type=Path, default=None, help="the authors' opensource_model.pth.tar, if you have it")
-    ap.add_argument("--methods", default="network,network-bf16,planesweep,sgm,gt-median")
+    ap.add_argument("--methods", default="network,hybrid,planesweep,sgm,gt-median",
+                    help="comma-separated; add network-bf16 / hybrid-bf16 (slow where bf16 is emulated)")
+    ap.add_argument("--scenes", type=int, default=200, help="generated scenes per generated benchmark (0: none)")
+    ap.add_argument("--only", default="", help="comma-separated data set names (prefixes) to run")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=here / "results" / "accuracy.json")
     args = ap.parse_args()
@@ -56,29 +106,47 @@ def main() -> int:
     methods = [m for m in args.methods.split(",") if m]
     if args.authors:
         methods.append("authors")
-    results: dict = {"machine_threads": args.threads, "weights": str(args.weights or "default"), "sequences": {}}
-    for name, seq in sequences(args.data):
+    only = [o for o in args.only.split(",") if o]
+    results: dict = {"machine": f"{cpu_name()}, {args.threads} threads, torch {torch.__version__}",
+                     "date": time.strftime("%Y-%m-%d"), "weights": str(args.weights or "default"),
+                     "generated_scenes": args.scenes, "generated_first_seed": BENCHMARK_SEED, "sequences": {}}
+    predictors: dict[str, Predictor] = {}
+
+    def predictor(method: str) -> Predictor:
+        if method not in predictors:
+            base, _, prec = method.partition("-")
+            weights = args.authors if method == "authors" else args.weights
+            predictors[method] = Predictor(weights=weights if base in ("network", "hybrid", "authors") else None,
+                                           method="network" if base == "authors" else base,
+                                           precision=prec or "fp32")
+        return predictors[method]
+
+    for name, data in datasets(args.data, args.scenes):
+        if only and not any(name.startswith(o) for o in only):
+            continue
         results["sequences"][name] = {}
         for method in methods:
             t0 = time.perf_counter()
+            views = isinstance(data, list)
             if method == "gt-median":
-                res = evaluate_protocol(None, seq, constant="gt-median", progress=False)
+                res = median_oracle(data) if views else evaluate_protocol(None, data, constant="gt-median",
+                                                                          progress=False)
+            elif views:
+                res = evaluate_views(predictor(method), data, progress=sys.stderr.isatty(), desc=name)
             else:
-                kind = {"network": ("network", "fp32", args.weights), "network-bf16": ("network", "bf16", args.weights),
-                        "authors": ("network", "fp32", args.authors)}.get(method, (method, "fp32", None))
-                pred = Predictor(weights=kind[2], method=kind[0], precision=kind[1])
-                res = evaluate_protocol(pred, seq, progress=sys.stderr.isatty())
+                res = evaluate_protocol(predictor(method), data, progress=sys.stderr.isatty())
             results["sequences"][name][method] = {**res.summary, "seconds_per_frame": res.seconds_per_frame,
                                                   "wall_s": time.perf_counter() - t0}
-            print(f"{name:24s} {method:13s} " + " ".join(f"{k}={res.summary[k]:.3f}" for k in ("l1_rel", "l1_inv", "sc_inv", "cp")),
+            print(f"{name:24s} {method:13s} " + " ".join(f"{k}={res.summary[k]:.3f}" for k in KEYS[:5]),
                   file=sys.stderr, flush=True)
-    header = f"{'sequence':24s} {'method':13s} " + " ".join(f"{k:>8s}" for k in KEYS) + f" {'frames':>6s}"
+    header = f"{'data':24s} {'method':13s} " + " ".join(f"{k:>12s}" for k in KEYS) + f" {'frames':>6s}"
     print(header)
     print("-" * len(header))
     for name, rows in results["sequences"].items():
         for method, r in rows.items():
-            print(f"{name:24s} {method:13s} " + " ".join(f"{r[k]:8.3f}" for k in KEYS) + f" {r['n_frames']:6d}")
-    print("(cp in %, delta as fractions; gt-median is an oracle using the ground truth's median depth)")
+            print(f"{name:24s} {method:13s} " + " ".join(f"{r[k]:12.3f}" for k in KEYS) + f" {r['n_frames']:6d}")
+    print("(cp, cp_off_edges in %, delta1 as a fraction; gt-median is an oracle using the ground truth's median depth)")
+    print(f"machine: {results['machine']}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2, default=lambda x: None if x != x else float(x)) + "\n")
     print(f"wrote {args.json}")

@@ -27,14 +27,15 @@ import cv2
 import numpy as np
 import torch
 
-from mvdepth_cli import native
+from mvdepth_cli import cost_volume as cost_volume_module, native
 from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
 from mvdepth_cli.classical import planesweep_inverse_depth, sgm_inverse_depth
 from mvdepth_cli.cost_volume import cost_volume_fast, cost_volume_torch, normalize_image
 from mvdepth_cli.flops import EXCLUDED, count_flops
 from mvdepth_cli.geometry import inverse_depth_planes, make_K, plane_homographies, pose_from_tq, relative_pose
 from mvdepth_cli.model import MVDepthNet
-from mvdepth_cli.predictor import Predictor
+from mvdepth_cli.hardware import cpu_bf16, resolve_precision
+from mvdepth_cli.predictor import DEFAULT_METHOD, Predictor
 from mvdepth_cli.sequence import run_sequence
 from mvdepth_cli.sequence_stream import FrameWorkers, plan_workers
 
@@ -135,9 +136,10 @@ def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
 
 
 def bench_model(name: str, weights: Path | None, precision: str, scene: dict, args: argparse.Namespace,
-                gemm: dict, compile: bool = False) -> tuple[dict, Predictor]:
-    """Median cost-volume / network / end-to-end times of `Predictor.predict`, FLOPs and FLOP bound."""
-    p = Predictor(weights, device=args.device, precision=precision, compile=compile)
+                gemm: dict, compile: bool = False, method: str = "network") -> tuple[dict, Predictor]:
+    """Median cost-volume / network / end-to-end times of `Predictor.predict`, FLOPs and FLOP bound.
+    For the hybrid, "network ms" includes its SGM step (the FLOP bound counts the network only)."""
+    p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method)
     call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
     t_first = time.perf_counter()
     call()
@@ -152,11 +154,12 @@ def bench_model(name: str, weights: Path | None, precision: str, scene: dict, ar
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     s = p.settings
     with torch.device("meta"):
-        net = MVDepthNet(s.n_planes, s.width)
+        net = MVDepthNet(s.n_planes, s.width, s.cost_rank)
         h, w = p.net_height, p.net_width  # the network runs at its checkpoint's size (the input is resized)
         flops = count_flops(net, torch.empty(1, 3, h, w), torch.empty(1, s.n_planes, h, w)).flops
-    bound_ms = flops / (gemm[precision]["best"] * 1e9) * 1e3
-    row = {"model": name, "width": s.width, "net_size": f"{w}x{h}", "precision": precision, "compiled": compile,
+    bound_ms = flops / (gemm[p.precision]["best"] * 1e9) * 1e3
+    row = {"model": name, "method": method, "cost_rank": s.cost_rank, "precision_asked": precision,
+           "precision_reason": p.precision_reason, "width": s.width, "net_size": f"{w}x{h}", "precision": p.precision, "compiled": compile,
            "fused_layers": p.n_fused,
            "flops": flops, "cost_volume_ms": med["cost_volume_ms"], "network_ms": med["network_ms"],
            "predict_ms": med["wall_ms"], "fps": 1e3 / med["wall_ms"], "flop_bound_ms": bound_ms,
@@ -200,20 +203,34 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="few repetitions: a smoke check, not a measurement")
     ap.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: their own)")
     ap.add_argument("--compile", action="store_true", help="also time the default model under torch.compile")
+    ap.add_argument("--all-precisions", action="store_true",
+                    help="also time bf16 where this CPU only emulates it (slow: seconds per frame for the full model)")
+    ap.add_argument("--avx2", action="store_true",
+                    help="also time the models as on an AVX2-only CPU (a subprocess with ONEDNN_MAX_CPU_ISA=AVX2 "
+                         "ATEN_CPU_CAPABILITY=avx2), in the same run")
+    ap.add_argument("--models-only", action="store_true", help=argparse.SUPPRESS)  # what --avx2's subprocess runs
     args = ap.parse_args()
     args.reps, args.warmup = (3, 1) if args.quick else (20, 3)
     if args.threads:
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)
     cuda = args.device.startswith("cuda")
-    precisions = ["fp32", "bf16", "fp16"] if cuda else ["fp32", "bf16"]
+    native_bf16, bf16_why = cpu_bf16()
+    precisions = ["fp32", "bf16", "fp16"] if cuda else ["fp32", "bf16"] if native_bf16 or args.all_precisions \
+        else ["fp32"]
+    auto_precision, auto_why = resolve_precision("auto", args.device)
     res: dict = {"load_avg_start": list(os.getloadavg()), "quick": args.quick, "reps": args.reps, "warmup": args.warmup,
                  "size_px": [W, H], "n_meas": 2, "n_planes": N_PLANES,
                  "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                              "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
                              "cv2_threads": cv2.getNumThreads(), "device": args.device,
                              "gpu": torch.cuda.get_device_name() if cuda else None,
-                             "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32 if cuda else None}}
+                             "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32 if cuda else None,
+                             "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
+                             "aten_cpu_capability": os.environ.get("ATEN_CPU_CAPABILITY"),
+                             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                             "native_bf16": native_bf16, "native_bf16_why": bf16_why},
+                 "auto_precision": auto_precision, "auto_precision_why": auto_why}
     try:
         with open("/proc/cpuinfo") as f:
             res["machine"]["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
@@ -223,6 +240,9 @@ def main() -> None:
           f"{torch.get_num_threads()} torch / {cv2.getNumThreads()} cv2 threads, "
           f"load avg {res['load_avg_start'][0]:.2f}"
           + (" [--quick: not a measurement]" if args.quick else ""))
+    print(f"torch CPU capability {res['machine']['cpu_capability']}; --precision auto -> {auto_precision} ({auto_why})"
+          + ("" if cuda or native_bf16 or args.all_precisions else "; bf16 rows skipped (emulated here: "
+                                                                   "--all-precisions times them)"))
 
     sizes = (1024, 2048) if args.quick else (2048, 4096)
     gemm = {p: {str(n): gemm_gflops(p, n, args.device) for n in sizes} for p in precisions}
@@ -236,10 +256,17 @@ def main() -> None:
     ref_T, meas_T = camera(2), [camera(0), camera(4)]
     scene = {"ref": view(canvas, ref_T), "meas": [view(canvas, T) for T in meas_T], "ref_T": ref_T, "meas_T": meas_T}
     res["cost_volume_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
-    path = "torch" if cuda else "compiled kernel" if native.kernels() is not None else "OpenCV"
+    chosen = dict(cost_volume_module.COST_PATHS)  # the one-off measurement's choice for this shape
+    res["cost_volume_path_choice"] = {str(k): v for k, v in chosen.items()}
+    path = "torch" if cuda else ("compiled kernel" if "native" in chosen.values() else "OpenCV, measured faster") \
+        if native.kernels() is not None else "OpenCV"
     res["cost_volume_path"] = path
     print(f"cost volume ({path}, {N_PLANES} planes, 2 frames, {W}x{H}): {res['cost_volume_ms']:.1f} ms (target <= 20 ms)")
-    if path == "compiled kernel":  # the fallback, in the same run
+    if native.kernels() is not None and not cuda:  # the kernel and the fallback, in the same run
+        os.environ["MVDEPTH_COST_PATH"] = "native"
+        res["cost_volume_kernel_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
+        del os.environ["MVDEPTH_COST_PATH"]
+        print(f"  the compiled kernel: {res['cost_volume_kernel_ms']:.1f} ms")
         with native.using(False):
             res["cost_volume_opencv_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
         print(f"  OpenCV warps (the fallback): {res['cost_volume_opencv_ms']:.1f} ms "
@@ -251,28 +278,48 @@ def main() -> None:
         if DEFAULT_WEIGHTS.is_file():
             default_w, res["default_weights"] = None, "shipped (mvdepth-default.safetensors)"
         else:
-            default_w = save_model(tmp / "default.safetensors", MVDepthNet(N_PLANES, 0.25), ModelSettings(width=0.25))
+            default_w = save_model(tmp / "default.safetensors", MVDepthNet(N_PLANES, 0.25, 16),
+                                   ModelSettings(width=0.25, net_width_px=160, net_height_px=128, cost_rank=16))
             res["default_weights"] = "RANDOM width 0.25: the shipped default weights are not installed"
+        # the default model of before this change (unfactored entry layer; speed does not depend on weights)
+        before_w = save_model(tmp / "before.safetensors", MVDepthNet(N_PLANES, 0.25),
+                              ModelSettings(width=0.25, net_width_px=160, net_height_px=128))
         full_w = save_model(tmp / "full.safetensors", MVDepthNet(N_PLANES, 1.0), ModelSettings(width=1.0))
-        print(f"default model: {res['default_weights']}; full model: random width 1.0")
-        print(f"{'model':8s} {'net':7s} {'prec':5s} {'GFLOP':>7s} {'cost ms':>8s} {'net ms':>8s} {'predict ms':>10s} {'FPS':>6s} "
-              f"{'bound ms':>9s} {'x bound':>8s}")
+        print(f"default model: {res['default_weights']}; before = the previous default's network (width 0.25, "
+              f"unfactored, random weights); full model: random width 1.0")
+        print(f"{'model':8s} {'method':8s} {'net':7s} {'prec':5s} {'GFLOP':>7s} {'cost ms':>8s} {'net ms':>8s} "
+              f"{'predict ms':>10s} {'FPS':>6s} {'bound ms':>9s} {'x bound':>8s}")
         res["models"], predictors = [], {}
-        jobs = [("default", default_w, p, False) for p in precisions] + [("full", full_w, p, False) for p in precisions]
-        jobs += [("default", default_w, "bf16", True)] if args.compile else []
-        for name, weights, precision, compiled in jobs:
-            row, p = bench_model(name, weights, precision, scene, args, gemm, compiled)
+        jobs = [("default", default_w, p, False, m) for p in precisions for m in ("hybrid", "network")]
+        jobs += [("before", before_w, p, False, "network") for p in precisions]
+        jobs += [("full", full_w, p, False, "network") for p in precisions]
+        jobs += [("default", default_w, "bf16", True, "network")] if args.compile else []
+        for name, weights, precision, compiled, method in jobs:
+            row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method)
             res["models"].append(row)
-            if name == "default" and not compiled:
+            if name == "default" and method == DEFAULT_METHOD and not compiled:
                 predictors[precision] = p
             del p
-            print(f"{name + ('*' if compiled else ''):8s} {row['net_size']:7s} {precision:5s} {row['flops'] / 1e9:7.1f} "
-                  f"{row['cost_volume_ms']:8.1f} {row['network_ms']:8.1f} {row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} "
-                  f"{row['x_flop_bound']:8.2f}")
+            print(f"{name + ('*' if compiled else ''):8s} {method:8s} {row['net_size']:7s} {precision:5s} "
+                  f"{row['flops'] / 1e9:7.1f} {row['cost_volume_ms']:8.1f} {row['network_ms']:8.1f} "
+                  f"{row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} {row['x_flop_bound']:8.2f}")
         print(f"  input 320x256, resized to each model's net size; predict ms = Predictor.predict end to end; "
-              f"cost ms = its resize + normalise + cost volume; "
+              f"cost ms = its resize + normalise + cost volume; net ms = the network (+ the hybrid's SGM step); "
               f"FLOPs = 2 x conv MACs counted from the layer shapes (not counted: {EXCLUDED})"
               + ("; * = torch.compile" if args.compile else ""))
+        if args.models_only:
+            print(json.dumps({"models": res["models"], "machine": res["machine"]}))
+            return
+        if args.avx2:  # the same rows as on an AVX2-only CPU, in the same run
+            env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+            cmd = [sys.executable, __file__, "--models-only", "--device", args.device] + (["--quick"] if args.quick else []) \
+                + (["--threads", str(args.threads)] if args.threads else [])
+            run = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            sub_res = json.loads(run.stdout.strip().splitlines()[-1])
+            res["models_avx2"], res["machine_avx2"] = sub_res["models"], sub_res["machine"]
+            print(f"as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2; the compiled kernels pick their "
+                  f"path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
+                                                   for r in res["models_avx2"]))
 
         res["sequence"] = []
         folder = write_sequence(tmp / "seq", canvas, 8 if args.quick else 100)
@@ -327,19 +374,23 @@ def main() -> None:
           + f", default {res['sgm_ms']:.0f} ms; without the compiled kernels {res['sgm_torch_ms']:.0f} ms "
           f"({res['sgm_torch_ms'] / res['sgm_ms']:.1f}x); planesweep: {res['planesweep_ms']:.1f} ms")
 
-    rows = {(r["model"], r["precision"]): r for r in res["models"] if not r["compiled"]}
-    full_low = rows[("full", "bf16")]
-    best_default = max((r for r in res["models"] if r["model"] == "default"), key=lambda r: r["fps"])
+    rows = {(r["model"], r["method"], r["precision"]): r for r in res["models"] if not r["compiled"]}
+    full_low = rows.get(("full", "network", "bf16"), rows[("full", "network", "fp32")])
+    best_default = max((r for r in res["models"] if r["model"] == "default" and r["method"] == DEFAULT_METHOD),
+                       key=lambda r: r["fps"])
+    before = max((r for r in res["models"] if r["model"] == "before"), key=lambda r: r["fps"])
     res["targets"] = {
         "cost_volume_le_20ms": res["cost_volume_ms"] <= 20.0,
         "default_ge_25fps": best_default["fps"] >= 25.0,
+        "default_not_slower_than_before": best_default["fps"] >= before["fps"],
         "full_low_precision_within_1.5x_bound": full_low["x_flop_bound"] <= 1.5,
         "sequence_within_10pct": all(s["ratio"] >= 0.9 for s in res["sequence"]),
         "sgm_le_100ms": res["sgm_ms"] <= 100.0,
     }
     res["load_avg_end"] = list(os.getloadavg())
-    print(f"targets: cost volume {res['cost_volume_ms']:.1f} ms (<= 20), default best {best_default['fps']:.1f} FPS "
-          f"({best_default['precision']}, >= 25), full {full_low['precision']} {full_low['x_flop_bound']:.2f} x bound "
+    print(f"targets: cost volume {res['cost_volume_ms']:.1f} ms (<= 20), default ({DEFAULT_METHOD}) best "
+          f"{best_default['fps']:.1f} FPS ({best_default['precision']}, >= 25; the previous default's network "
+          f"{before['fps']:.1f} FPS in this run: {best_default['fps'] / before['fps']:.2f}x), full {full_low['precision']} {full_low['x_flop_bound']:.2f} x bound "
           f"(<= 1.5), sequence {min(s['ratio'] for s in res['sequence']):.2f} x predict (>= 0.9)")
     print(f"load avg at start {res['load_avg_start'][0]:.2f}, at end {res['load_avg_end'][0]:.2f}")
     if args.json:

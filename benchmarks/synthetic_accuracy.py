@@ -1,13 +1,17 @@
 #!/usr/bin/env python
 """Accuracy of checkpoints on generated scenes no training run sees: what we choose models by.
 
-Each checkpoint runs end to end (`Predictor.predict`, 320x256, two measurement frames) on the same
-unseen scenes of `mvdepth_cli.synthetic` (seeds from 20,000,000 on; training uses seeds below
-400,000, its validation 1,000,000,000 on, the tests 10,000,000 on). Prints one table (mean over
-scenes of L1-rel, L1-inv, sc-inv, C.P.) and writes JSON. The real sequences of shared/data are
-never used to choose between models: `benchmarks/accuracy.py` measures the chosen one.
+Each checkpoint runs end to end (`Predictor.predict`, 320x256, two measurement frames, the default
+method unless --methods says otherwise) on the same unseen scenes of `mvdepth_cli.synthetic` (seeds
+from 20,000,000 on; training uses seeds below 400,000, its validation 1,000,000,000 on, the tests
+10,000,000 on, the hybrid's choice of window 30,000,000 on, the accuracy benchmark 40,000,000 on),
+rendered ordinary (with sensor effects, as in training) and clean (the same scenes without them).
+Prints one table (mean over scenes of L1-rel, L1-inv, sc-inv, C.P., per kind and the mean C.P. of
+the kinds) and writes JSON. The real data of shared/data is never used to choose between models:
+`benchmarks/accuracy.py` measures the chosen one.
 
-    python benchmarks/synthetic_accuracy.py CKPT [CKPT ...] [--scenes 40] [--json out.json]
+    python benchmarks/synthetic_accuracy.py CKPT [CKPT ...] [--scenes 80] [--kinds ordinary,clean]
+                                            [--methods hybrid,network] [--json out.json]
 """
 from __future__ import annotations
 
@@ -20,16 +24,16 @@ import numpy as np
 import torch
 
 from mvdepth_cli.metrics import depth_metrics
-from mvdepth_cli.predictor import Predictor
+from mvdepth_cli.predictor import DEFAULT_METHOD, Predictor
 from mvdepth_cli.synthetic import SceneGenerator
 
 FIRST_SEED = 20_000_000
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp")
 
 
-def evaluate(weights: Path, scenes: list, threads: int | None) -> dict[str, float]:
+def evaluate(weights: Path, method: str, scenes: list, threads: int | None) -> dict[str, float]:
     """Mean metrics of one checkpoint over the scenes."""
-    predictor = Predictor(weights=weights, threads=threads)
+    predictor = Predictor(weights=weights, threads=threads, method=method)
     rows = []
     for s in scenes:
         inv = predictor.predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, s.world_T_meas)
@@ -40,26 +44,35 @@ def evaluate(weights: Path, scenes: list, threads: int | None) -> dict[str, floa
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", type=Path)
-    parser.add_argument("--scenes", type=int, default=40)
+    parser.add_argument("--scenes", type=int, default=80)
+    parser.add_argument("--kinds", default="ordinary,clean")
+    parser.add_argument("--methods", default=DEFAULT_METHOD)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    gen = SceneGenerator(height=256, width=320, n_meas=(2, 2))
-    scenes = [gen.sample(FIRST_SEED + k) for k in range(args.scenes)]
-    results = {}
-    print(f"{'checkpoint':60s} {'L1-rel':>7s} {'L1-inv':>7s} {'sc-inv':>7s} {'C.P. %':>7s}")
+    kinds = [k for k in args.kinds.split(",") if k]
+    scenes = {kind: [SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind == "clean").sample(FIRST_SEED + k)
+                     for k in range(args.scenes)] for kind in kinds}
+    results: dict = {}
+    print(f"{'checkpoint':48s} {'method':8s} " + " ".join(f"{kind[:5]:>5s} {'L1-rel':>7s} {'L1-inv':>7s} {'C.P. %':>7s}"
+                                                          for kind in kinds) + f" {'mean C.P.':>9s}")
     for path in args.checkpoints:
-        m = results[str(path)] = evaluate(path, scenes, args.threads)
-        print(f"{str(path):60s} {m['l1_rel']:7.4f} {m['l1_inv']:7.4f} {m['sc_inv']:7.4f} {m['cp']:7.2f}")
-    print(f"{args.scenes} generated scenes (seeds {FIRST_SEED}-{FIRST_SEED + args.scenes - 1}), 320x256, "
+        for method in [m for m in args.methods.split(",") if m]:
+            r = results.setdefault(str(path), {})[method] = {kind: evaluate(path, method, scenes[kind], args.threads)
+                                                              for kind in kinds}
+            r["mean_cp"] = float(np.mean([r[kind]["cp"] for kind in kinds]))
+            print(f"{str(path)[-48:]:48s} {method:8s} " + " ".join(
+                f"{'':5s} {r[k]['l1_rel']:7.4f} {r[k]['l1_inv']:7.4f} {r[k]['cp']:7.2f}" for k in kinds)
+                + f" {r['mean_cp']:9.2f}", flush=True)
+    print(f"{args.scenes} generated scenes per kind (seeds {FIRST_SEED}-{FIRST_SEED + args.scenes - 1}), 320x256, "
           f"2 measurement frames; {time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"scenes": args.scenes, "first_seed": FIRST_SEED, "results": results},
-                                        indent=2) + "\n")
+        args.json.write_text(json.dumps({"scenes": args.scenes, "first_seed": FIRST_SEED, "kinds": kinds,
+                                         "results": results}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ class ModelSettings:
     std: float = 35.0
     sampling: str = "pixel"  # "authors": their (u - W/2)/(W/2) + align_corners=True convention
     source: str = "mvdepth"
+    cost_rank: int | None = None  # planes mixed into this many channels before the entry convolution
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelSettings":
@@ -72,6 +73,9 @@ class ModelSettings:
                    and not self.net_height_px % 32, f"network size {self.net_width_px}x{self.net_height_px} "
                                                     "must be positive multiples of 32"),
                   (self.std > 0, f"std {self.std} must be positive"),
+                  (self.cost_rank is None or (isinstance(self.cost_rank, int) and not isinstance(self.cost_rank, bool)
+                                              and 1 <= self.cost_rank <= self.n_planes),
+                   f"cost_rank {self.cost_rank!r} must be empty or a whole number in 1..n_planes"),
                   (self.color_order in ("rgb", "bgr"), f"color_order {self.color_order!r} must be 'rgb' or 'bgr'"),
                   (self.sampling in ("pixel", "authors"), f"sampling {self.sampling!r} must be 'pixel' or 'authors'"))
         return next((why for ok, why in checks if not ok), None)
@@ -92,7 +96,7 @@ AUTHORS_SETTINGS = ModelSettings(color_order="bgr", sampling="authors", source="
 
 
 def _expected_state(settings: ModelSettings) -> dict[str, torch.Size]:
-    model = MVDepthNet(settings.n_planes, settings.width)
+    model = MVDepthNet(settings.n_planes, settings.width, settings.cost_rank)
     return {k: v.shape for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
 
 
@@ -108,7 +112,7 @@ def _check_state(path: Path, state: dict[str, torch.Tensor], settings: ModelSett
         if unexpected:
             parts.append(f"unexpected {len(unexpected)} keys (e.g. '{unexpected[0]}')")
         raise file_error(path, f"not an MVDepthNet checkpoint: {', '.join(parts)}; expected the keys of "
-                               f"MVDepthNet(width={settings.width}, planes={settings.n_planes})")
+                               f"MVDepthNet(width={settings.width}, planes={settings.n_planes}, cost_rank={settings.cost_rank})")
     for k, shape in expected.items():
         if not isinstance(state[k], torch.Tensor):
             raise file_error(path, f"'{k}' is a {type(state[k]).__name__}, expected a tensor of shape {tuple(shape)}")
@@ -119,7 +123,7 @@ def _check_state(path: Path, state: dict[str, torch.Tensor], settings: ModelSett
 
 def _build(path: Path, state: dict[str, torch.Tensor], settings: ModelSettings) -> MVDepthNet:
     _check_state(path, state, settings)
-    model = MVDepthNet(settings.n_planes, settings.width)
+    model = MVDepthNet(settings.n_planes, settings.width, settings.cost_rank)
     model.load_state_dict({k: v.float() for k, v in state.items() if not k.endswith("num_batches_tracked")}, strict=False)
     return model.eval()
 

@@ -8,6 +8,7 @@ import click
 
 from . import __version__, native
 from .errors import MvdepthError
+from .hardware import cpu_bf16
 
 
 class _Group(click.Group):
@@ -43,7 +44,8 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="mvdepth",
-                      message=f"%(prog)s %(version)s (compiled kernels: {native.status()})")
+                      message=f"%(prog)s %(version)s (compiled kernels: {native.status()}; "
+                              f"bf16 on this CPU: {'native' if cpu_bf16()[0] else 'emulated'}: {cpu_bf16()[1]})")
 @click.option("--debug", is_flag=True, help="Show the full Python traceback on errors.")
 @click.pass_context
 def cli(ctx: click.Context, debug: bool) -> None:

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from functools import partial
 from types import ModuleType
 
@@ -107,14 +108,60 @@ def cost_volume_fast(
                              f"{'as (H, W, D)' if planes_last else ''}, got {out_dhw.dtype} {out_dhw.shape}")
     workers = max(1, min(cv2.getNumThreads() if threads is None else int(threads), n_planes))
     kernels = native.kernels()
+
+    def run_opencv() -> None:
+        if planes_last:
+            cost[...] = planes_last_copy(_cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33,
+                                                      np.empty((n_planes, h, w), np.float32), workers), workers)
+        else:
+            _cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33, cost, workers)
+
     if kernels is not None and (h + 3) * (w + 3) * 4 < 2**31:  # the kernel's tap offsets are 32-bit
-        _cost_native(kernels, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
-    elif planes_last:
-        cost[...] = planes_last_copy(_cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33,
-                                                  np.empty((n_planes, h, w), np.float32), workers), workers)
+        run_native = partial(_cost_native, kernels, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
+        # planes-last, the kernel writes the network's layout directly where OpenCV needs a transposing
+        # copy after it (1.4x slower on a Zen 2 EPYC): no contest, and nothing measured
+        path = "native" if planes_last else \
+            cost_path((h, w, n_planes, len(meas_list_hw3), workers), run_native, run_opencv)
+        (run_native if path == "native" else run_opencv)()
     else:
-        _cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33, cost, workers)
+        run_opencv()
     return cost.transpose(2, 0, 1) if planes_last else cost
+
+
+FALLBACK_MARGIN = 0.10
+COST_PATHS: dict[tuple, str] = {}  # (H, W, D, frames, threads) of (D, H, W) volumes -> the faster path, once measured
+_COST_PATHS_LOCK = threading.Lock()
+
+
+def cost_path(key: tuple, run_native: Callable[[], None], run_opencv: Callable[[], None]) -> str:
+    """'native' or 'opencv' for a (D, H, W) volume: the compiled kernel unless OpenCV's warps were
+    faster by more than `FALLBACK_MARGIN` the first time a volume of this `key` was made in this process (both run on
+    that call and fill the same output; their numbers agree to float32 rounding, not bit for bit,
+    so near-ties keep the kernel and a machine keeps giving the same files). The kernel can lose on
+    CPUs without AVX-512 (measured on a Zen 2 EPYC: 28.6 against 27.4 ms for a (D, H, W) volume at
+    320x256; planes-last, the network's layout, is not measured: 7.6 against 10.6 ms at 160x128).
+    MVDEPTH_COST_PATH=native|opencv skips the measurement."""
+    forced = os.environ.get("MVDEPTH_COST_PATH", "auto").strip().lower()
+    if forced in ("native", "opencv"):
+        return forced
+    with _COST_PATHS_LOCK:
+        if key not in COST_PATHS:
+            COST_PATHS[key] = faster_path({"native": run_native, "opencv": run_opencv}, margin=FALLBACK_MARGIN)
+        return COST_PATHS[key]
+
+
+def faster_path(runs: dict[str, Callable[[], None]], repeats: int = 3, margin: float = 0.0) -> str:
+    """The name of the fastest callable (each run `repeats` times in turn, best time of each); the
+    first one keeps the place unless another is faster by more than `margin` (a fraction)."""
+    best = {name: float("inf") for name in runs}
+    for _ in range(repeats):
+        for name, run in runs.items():
+            t0 = time.perf_counter()
+            run()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    first = next(iter(runs))
+    fastest = min(best, key=best.get)
+    return fastest if best[fastest] < best[first] * (1.0 - margin) else first
 
 
 def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],

@@ -303,6 +303,31 @@ def read_npy(path: str | Path) -> np.ndarray:
     return array.astype(np.float32)
 
 
+def read_pfm(path: str | Path) -> np.ndarray:
+    """Portable float map (`Pf` one channel, little- or big-endian) -> float32 H x W, top row first
+    (PFM stores rows bottom to top). Values as stored: Middlebury's `inf` (unknown) stays inf."""
+    path = Path(path)
+    data = _read_file_bytes(path)
+    parts = data.split(maxsplit=4)  # "Pf", width, height, scale, then the raster after one whitespace byte
+    if len(parts) < 5 or parts[0] not in (b"Pf", b"PF"):
+        raise file_error(path, "not a PFM file (expected a 'Pf' header)")
+    if parts[0] == b"PF":
+        raise file_error(path, "is a 3-channel PFM; expected one channel (Pf)")
+    try:
+        width, height, scale = int(parts[1]), int(parts[2]), float(parts[3])
+    except ValueError:
+        raise file_error(path, "bad PFM header (width, height and scale must be numbers)") from None
+    if width < 1 or height < 1 or scale == 0:
+        raise file_error(path, f"bad PFM header (size {width}x{height}, scale {scale})")
+    header_len = len(data) - len(parts[4])
+    raster = data[header_len:]
+    if len(raster) < 4 * width * height:
+        raise file_error(path, f"PFM raster is cut off ({len(raster)} bytes for {width}x{height} floats)")
+    dtype = "<f4" if scale < 0 else ">f4"
+    array = np.frombuffer(raster[:4 * width * height], dtype=dtype).reshape(height, width)
+    return np.ascontiguousarray(array[::-1]).astype(np.float32)
+
+
 def write_npy(path: str | Path, array: np.ndarray) -> None:
     """Write an array as .npy, atomically."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:

@@ -32,11 +32,14 @@ MIN_DEPTH_M = 0.1
 MAX_DEPTH_M = 50.0
 CP_THRESHOLD = 0.10
 DELTA = 1.25  # delta_k: max(d/g, g/d) < 1.25^k
+EDGE_JUMP = 0.05  # an inverse-depth step of over 5 % between 4-neighbours is a depth edge
+EDGE_RADIUS_PX = 3  # "away from depth edges" = more than 3 px from one
 
 ERROR_KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "abs_rel", "sq_rel", "rmse", "rmse_log",
               "delta1", "delta2", "delta3")
 FRAME_KEYS = (*ERROR_KEYS, "density", "n_pixels")
 SUMMARY_KEYS = (*ERROR_KEYS, "density", "n_frames", "n_pixels")
+OPTIONAL_KEYS = ("cp_off_edges",)  # per-frame extras that `mean_metrics` averages where every frame has them
 
 
 def valid_gt_mask(gt_depth: np.ndarray, min_depth: float = MIN_DEPTH_M,
@@ -126,15 +129,48 @@ def _metric_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None, min
             *(int(np.count_nonzero(ratio < DELTA**k)) for k in (1, 2, 3)))
 
 
+def depth_edge_mask(gt_depth: np.ndarray, jump: float = EDGE_JUMP, radius: int = EDGE_RADIUS_PX) -> np.ndarray:
+    """Bool (H, W): pixels within `radius` px (Euclidean) of a ground-truth depth edge, i.e. a pair of
+    4-neighbours, both with valid depth (finite, > 0), whose inverse depths differ by more than
+    `jump` of the smaller one. What is left out is where "away from depth edges" is scored."""
+    gt = np.asarray(gt_depth, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(np.isfinite(gt) & (gt > 0), 1.0 / gt, np.nan)
+    edge = np.zeros(gt.shape, bool)
+    for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                 ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+        ia, ib = inv[a], inv[b]
+        with np.errstate(invalid="ignore"):
+            step = np.abs(ia - ib) > jump * np.minimum(ia, ib)  # NaN (invalid) compares False
+        edge[a] |= step
+        edge[b] |= step
+    if radius <= 0 or not edge.any():
+        return edge
+    import cv2  # noqa: PLC0415 - only this function needs it
+
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(edge.astype(np.uint8), disc).astype(bool)
+
+
+def cp_off_edges(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray | None = None,
+                 min_depth: float = MIN_DEPTH_M, max_depth: float = MAX_DEPTH_M) -> float:
+    """C.P. (%) over the scored pixels more than `EDGE_RADIUS_PX` from a depth edge (`depth_edge_mask`)."""
+    keep = valid_gt_mask(gt_depth, min_depth, max_depth) if valid is None else np.asarray(valid, bool)
+    keep = keep & ~depth_edge_mask(gt_depth)
+    return depth_metrics(pred_depth, gt_depth, keep, min_depth, max_depth)["cp"]
+
+
 def mean_metrics(frames: Iterable[Mapping[str, float]]) -> dict[str, float]:
     """Average per-frame metric dicts: each metric over the frames where it is finite.
 
     `n_frames` counts frames with any valid ground truth (defined density); `n_pixels` is the sum.
-    Metrics no frame defines are NaN.
+    Metrics no frame defines are NaN. Optional keys every frame has (`OPTIONAL_KEYS`, e.g.
+    `cp_off_edges`) are averaged the same way.
     """
     frames = list(frames)
     out: dict[str, float] = {}
-    for key in (*ERROR_KEYS, "density"):
+    extra = [k for k in OPTIONAL_KEYS if frames and all(k in f for f in frames)]
+    for key in (*ERROR_KEYS, "density", *extra):
         values = np.array([f[key] for f in frames], dtype=np.float64)
         values = values[np.isfinite(values)]
         out[key] = float(values.mean()) if values.size else float("nan")

@@ -3,7 +3,10 @@
 Input: the reference image (3 channels) stacked with the cost volume (n_planes channels);
 output: inverse depth (1/m) = 2 sigmoid(.) at 1, 1/2, 1/4 and 1/8 of the input size.
 Height and width must be multiples of 32. `width` scales every channel count (1.0 = the paper's
-33,898,500 parameters at 64 planes).
+33,898,500 parameters at 64 planes). `cost_rank` r (ours, not the paper's): a 1x1 convolution first
+mixes the cost volume's planes into r channels, so that the 7x7 entry convolution (most of the
+network's FLOPs) reads 3 + r channels instead of 3 + 64; `factor_cost_input` makes such a network
+from a trained one with the same outputs to within the cost volume's energy outside r dimensions.
 """
 from __future__ import annotations
 
@@ -40,13 +43,18 @@ def _disp_block(c_in: int) -> nn.Sequential:
 class MVDepthNet(nn.Module):
     """Encoder-decoder of Table 1: forward(ref_b3hw, cost_bdhw) -> [inv1, inv2, inv3, inv4] (B,1,h,w) in 1/m."""
 
-    def __init__(self, n_planes: int = 64, width: float = 1.0) -> None:
+    def __init__(self, n_planes: int = 64, width: float = 1.0, cost_rank: int | None = None) -> None:
         super().__init__()
         self.n_planes = n_planes
         self.width = width
+        self.cost_rank = cost_rank
         enc = [scaled_channels(c, width) for c in ENCODER_CHANNELS]
         up = [scaled_channels(c, width) for c in UPCONV_CHANNELS]
-        c_in = 3 + n_planes
+        if cost_rank is not None:
+            if not 1 <= cost_rank <= n_planes:
+                raise ValueError(f"cost_rank must be in 1..{n_planes}, got {cost_rank}")
+            self.cost_reduce = nn.Conv2d(n_planes, cost_rank, 1, bias=False)
+        c_in = 3 + (n_planes if cost_rank is None else cost_rank)
         for i, (c, k) in enumerate(zip(enc, ENCODER_KERNELS), start=1):
             setattr(self, f"conv{i}", _down_block(c_in, c, k))
             c_in = c
@@ -70,7 +78,10 @@ class MVDepthNet(nn.Module):
         h, w = ref_b3hw.shape[-2:]
         if h % 32 or w % 32:
             raise ValueError(f"network input {w}x{h} is not a multiple of 32")
-        x = torch.cat([ref_b3hw, cost_bdhw.to(ref_b3hw.dtype)], dim=1)
+        cost = cost_bdhw.to(ref_b3hw.dtype)
+        if self.cost_rank is not None:
+            cost = self.cost_reduce(cost)
+        x = torch.cat([ref_b3hw, cost], dim=1)
         c1 = self.conv1(x)
         c2 = self.conv2(c1)
         c3 = self.conv3(c2)
@@ -87,6 +98,28 @@ class MVDepthNet(nn.Module):
         i1 = self.iconv1(torch.cat([self.upconv1(i2), F.interpolate(inv2, scale_factor=2.0, mode="nearest")], 1))
         inv1 = 2.0 * self.disp1(i1)
         return [inv1, inv2, inv3, inv4]
+
+
+@torch.no_grad()
+def factor_cost_input(model: MVDepthNet, cost_samples_nd: torch.Tensor, rank: int) -> MVDepthNet:
+    """A `cost_rank`-`rank` copy of an unfactored `model` (eval mode): the 1x1 reduction is the top
+    `rank` principal directions U (uncentred) of the cost vectors `cost_samples_nd` (N, n_planes: one
+    pixel's plane costs each, from the data the network sees), and the entry convolution's cost
+    weights W become W U, so that W x ~ (W U)(U^T x) for every x near that subspace."""
+    if model.cost_rank is not None:
+        raise ValueError("the network's cost input is already factored")
+    x = cost_samples_nd.double()
+    if x.ndim != 2 or x.shape[1] != model.n_planes:
+        raise ValueError(f"cost samples must be (N, {model.n_planes}), got {tuple(x.shape)}")
+    _, vectors = torch.linalg.eigh(x.T @ x / len(x))
+    u = vectors[:, -rank:].flip(1)  # (n_planes, rank), largest first
+    out = MVDepthNet(model.n_planes, model.width, rank)
+    state = {k: v for k, v in model.state_dict().items()}
+    w = state["conv1.0.weight"].double()  # (C, 3 + n_planes, k, k)
+    state["conv1.0.weight"] = torch.cat([w[:, :3], torch.einsum("oikl,ir->orkl", w[:, 3:], u)], 1).float()
+    state["cost_reduce.weight"] = u.T.float()[:, :, None, None].contiguous()
+    out.load_state_dict(state)
+    return out.eval()
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -14,7 +14,7 @@ from .depth_io import read_rgb
 from .errors import MvdepthError, MvdepthWarning, file_error
 from .outputs import FrameOutputs, ensure_out_dir, write_frame_outputs
 from .parsers import check_baseline, check_pose_units, read_intrinsics, read_poses
-from .predictor import Predictor
+from .predictor import DEFAULT_METHOD, Predictor
 from .sanity import check_depth_range, check_overlap, check_parallax
 
 
@@ -54,7 +54,7 @@ def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequen
 
 
 def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequence[str], out_dir: Path = Path("."),
-                  weights: Path | None = None, device: str = "cpu", precision: str = "fp32", method: str = "network",
+                  weights: Path | None = None, device: str = "cpu", precision: str = "fp32", method: str = DEFAULT_METHOD,
                   depth_scale: float = 5000.0, predictor: Predictor | None = None) -> PredictResult:
     """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png in out_dir."""
     if not meas:

@@ -17,10 +17,17 @@ from torch import nn
 from .checkpoint import ModelSettings, load_model
 from .cost_volume import authors_sampling, cost_volume_fast, cost_volume_torch, normalize_image, planes_last_copy
 from .errors import MvdepthError, MvdepthWarning
+from .hardware import PRECISIONS, resolve_precision
 from .model import fold_batchnorm
 from .geometry import baseline_m, inverse_depth_planes, is_rotation, plane_homographies, relative_pose, scale_intrinsics
 
-METHODS = ("network", "planesweep", "sgm")
+METHODS = ("network", "hybrid", "planesweep", "sgm")
+NETWORK_METHODS = ("network", "hybrid")  # the methods that run the network (and need weights)
+DEFAULT_METHOD = "hybrid"  # the most accurate on generated scenes, ordinary and clean (MODEL_CARD.md)
+# the hybrid's window (planes either side of the network's estimate) and SGM penalty P2 (x the cost
+# spread), chosen on generated scenes only (MODEL_CARD.md)
+HYBRID_WINDOW = 3
+HYBRID_P2 = 32.0
 MIN_BASELINE_M = 1e-4
 _FUSABLE = {nn.ReLU: "relu", nn.Sigmoid: "sigmoid"}
 
@@ -130,9 +137,13 @@ class Predictor:
     """Inverse depth of a reference image from measurement images with known poses and intrinsics.
 
     weights: a checkpoint path (the project's safetensors or the authors' .pth.tar), None = the
-    default model shipped with the package. method: "network" (MVDepthNet), "planesweep"
-    (winner-take-all after box aggregation) or "sgm" (semi-global matching over the planes); the
-    classical methods need no weights. precision: fp32 | bf16 | fp16 for the network.
+    default model shipped with the package. method: "network" (MVDepthNet alone), "hybrid" (the
+    network's estimate refined by semi-global matching over the same cost volume within
+    +-`hybrid_window` planes of it, P2 = `hybrid_p2` x the cost spread: `classical.hybrid_inverse_depth`), "planesweep" (winner-take-all
+    after box aggregation) or "sgm" (semi-global matching over the planes); the classical methods
+    need no weights. precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device
+    computes it natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one
+    chosen and `precision_reason` why.
     threads: torch intra-op and cost-volume threads (process-wide torch setting; None = leave as is).
     fuse: on CPU, run each convolution and its activation as one oneDNN call where this torch can.
     compile: torch.compile the network (faster, but the first call compiles for ~20 s or more).
@@ -141,16 +152,19 @@ class Predictor:
     """
 
     def __init__(self, weights: str | Path | None = None, device: str = "cpu", precision: str = "fp32",
-                 method: str = "network", net_size: tuple[int, int] | None = None,
+                 method: str = DEFAULT_METHOD, net_size: tuple[int, int] | None = None,
                  sgm_p1: float = 2.0, sgm_p2: float = 64.0, box: int = 5, threads: int | None = None,
-                 fuse: bool = True, compile: bool = False, trace: bool = True) -> None:
+                 fuse: bool = True, compile: bool = False, trace: bool = True,
+                 hybrid_window: int = HYBRID_WINDOW, hybrid_p2: float = HYBRID_P2) -> None:
         if method not in METHODS:
             raise MvdepthError(f"unknown method '{method}' (use one of {', '.join(METHODS)})")
-        if precision not in ("fp32", "bf16", "fp16"):
-            raise MvdepthError(f"unknown precision '{precision}' (use fp32, bf16 or fp16)")
-        self.method, self.precision = method, precision
+        if precision not in PRECISIONS:
+            raise MvdepthError(f"unknown precision '{precision}' (use {', '.join(PRECISIONS)})")
         self.device = resolve_device(device)
-        self.sgm_p1, self.sgm_p2, self.box = sgm_p1, sgm_p2, box
+        precision, self.precision_reason = resolve_precision(precision, self.device)
+        self.method, self.precision = method, precision
+        self.sgm_p1, self.sgm_p2, self.box, self.hybrid_window = sgm_p1, sgm_p2, box, int(hybrid_window)
+        self.hybrid_p2 = float(hybrid_p2)
         if threads is not None:
             if int(threads) < 1:
                 raise MvdepthError(f"threads must be at least 1, got {threads}")
@@ -158,7 +172,7 @@ class Predictor:
         self.threads = threads
         self.model: nn.Module | None = None
         self.n_fused = 0
-        if method == "network":
+        if method in NETWORK_METHODS:
             model, self.settings = load_model(weights)
             self.dtype = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
             model = fold_batchnorm(model.eval())  # inference only: fewer passes over memory
@@ -226,7 +240,7 @@ class Predictor:
                                      torch.from_numpy(np.stack(homs)).to(self.device)[None])[0]
             return imgs[0], cost
         return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=threads or self.threads,
-                                         planes_last=self.method == "network")
+                                         planes_last=self.method in NETWORK_METHODS)
 
     @torch.inference_mode()
     def infer(self, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,
@@ -234,7 +248,7 @@ class Predictor:
         """Network-resolution inverse depth (1/m) from a normalised reference and its cost volume.
         threads: this call's copy / SGM threads (None = the predictor's; torch's own are process-wide)."""
         threads = threads or self.threads
-        if self.method == "network":
+        if self.method in NETWORK_METHODS:
             cl = torch.channels_last
             # a 1 x H x W x C array seen as (1, C, H, W) has channels_last strides (batch stride
             # included: torch.cat falls back to NCHW for a tensor made by permute(2, 0, 1)[None])
@@ -248,11 +262,15 @@ class Predictor:
                 cost = cost_dhw[None]
             # .to keeps the channels_last strides; asking for them in .to is ~3x slower on CPU
             ref, cost = (t.to(self.device, self.dtype).contiguous(memory_format=cl) for t in (ref, cost))
-            inv = self._net(ref, cost)[0]
-            return inv[0, 0].float().cpu().numpy()
+            inv = self._net(ref, cost)[0][0, 0].float().cpu().numpy()
+            if self.method == "network":
+                return inv
         from . import classical  # noqa: PLC0415
 
         cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
+        if self.method == "hybrid":
+            return classical.hybrid_inverse_depth(cost, self.inv_depths, inv, self.hybrid_window, self.sgm_p1,
+                                                  self.hybrid_p2, threads=threads)
         if self.method == "sgm":
             return classical.sgm_inverse_depth(cost, self.inv_depths, self.sgm_p1, self.sgm_p2,
                                                threads=threads).astype(np.float32)

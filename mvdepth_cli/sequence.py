@@ -47,7 +47,7 @@ from .geometry import baseline_m, view_angle_deg
 from .metrics import FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics
 from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, output_paths, write_frame_outputs
 from .pointcloud import POINTS_SUFFIX, PlyStream, frame_points, world_points
-from .predictor import MIN_BASELINE_M, Predictor
+from .predictor import DEFAULT_METHOD, MIN_BASELINE_M, NETWORK_METHODS, Predictor
 from .sanity import SATURATED_FRACTION, check_sequence_overlap, saturated_fractions
 from .selection import measurement_keyframes, select_measurement_frames
 from .sequence_stream import (QUEUE_SIZE, FrameWorkers, Job, Loaded, Prefetcher, StagedCsv,  # noqa: F401 (QUEUE_SIZE)
@@ -152,7 +152,7 @@ def _model_info(predictor: Predictor, weights: str | Path | None, own_predictor:
     """What produced the depth maps, without paths: method, weights file name and hash, settings."""
     s = predictor.settings
     info: dict = {"method": predictor.method}
-    if predictor.method == "network":
+    if predictor.method in NETWORK_METHODS:
         path = Path(weights) if weights is not None else (DEFAULT_WEIGHTS if own_predictor else None)
         digest = None
         if path is not None and path.is_file():
@@ -162,7 +162,10 @@ def _model_info(predictor: Predictor, weights: str | Path | None, own_predictor:
                     h.update(block)
             digest = h.hexdigest()[:16]
         info.update(weights=None if path is None else ("default" if path == DEFAULT_WEIGHTS else path.name),
-                    weights_sha256=digest, source=s.source, width=s.width, precision=predictor.precision)
+                    weights_sha256=digest, source=s.source, width=s.width, precision=predictor.precision,
+                    precision_reason=predictor.precision_reason)
+        if predictor.method == "hybrid":
+            info.update(hybrid_window=predictor.hybrid_window, sgm_p1=predictor.sgm_p1, sgm_p2=predictor.hybrid_p2)
     elif predictor.method == "sgm":
         info.update(sgm_p1=predictor.sgm_p1, sgm_p2=predictor.sgm_p2)
     else:
@@ -176,7 +179,9 @@ def _claim_folder(out: Path, settings: dict, model: dict) -> bool | None:
     """Record in `out` which settings and model its frame files come from. Returns True when an
     earlier run recorded the same (its frames may be resumed), False when it recorded others, None
     when none did (files there, if any, are of unknown origin and are not resumed either)."""
-    key = _dump({"settings": {k: settings[k] for k in _OUTPUT_SETTINGS}, "model": model})
+    # why a precision was chosen does not change the frames: an "auto" run resumes an "fp32" one
+    key = _dump({"settings": {k: settings[k] for k in _OUTPUT_SETTINGS},
+                 "model": {k: v for k, v in model.items() if k != "precision_reason"}})
     try:
         before = (out / RUN_STATE).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError):
@@ -245,7 +250,7 @@ def _check_settings(min_angle: float, min_baseline: float, measurements: int, ev
 
 
 def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", intrinsics: str | Path | None = None,
-                 weights: str | Path | None = None, method: str = "network", min_angle: float = 15.0,
+                 weights: str | Path | None = None, method: str = DEFAULT_METHOD, min_angle: float = 15.0,
                  min_baseline: float = 0.3, measurements: int = 2, every: int = 1, device: str = "cpu",
                  precision: str = "fp32", resume: bool = True, point_cloud: bool = False, depth_scale: float = 5000.0,
                  progress: bool = True, predictor: Predictor | None = None, max_frames: int | None = None,

@@ -131,3 +131,48 @@ def test_planes_last_layout_holds_the_same_volume():
         np.testing.assert_allclose(filled, planes, atol=1e-5)
     with pytest.raises(ValueError, match="out_dhw"):  # a C-contiguous (D, H, W) array is not planes-last memory
         cost_volume_fast(ref_n, meas_n, homs, out_dhw=np.empty((8, 24, 40), np.float32), planes_last=True)
+
+
+def test_faster_path_picks_the_quicker_callable() -> None:
+    import time
+
+    from mvdepth_cli.cost_volume import faster_path
+
+    calls = []
+    runs = {"native": lambda: (calls.append("n"), time.sleep(0.004)), "opencv": lambda: calls.append("o")}
+    assert faster_path(runs) == "opencv"
+    runs = {"native": lambda: None, "opencv": lambda: time.sleep(0.004)}
+    assert faster_path(runs) == "native"
+    assert calls.count("n") == calls.count("o") == 3
+    # within the margin the first (the kernel) keeps its place
+    assert faster_path({"native": lambda: time.sleep(0.0105), "opencv": lambda: time.sleep(0.01)}, margin=0.3) == "native"
+
+
+@pytest.mark.parametrize("choice", ["native", "opencv"])
+def test_cost_volume_takes_the_measured_path_and_both_give_the_same_volume(monkeypatch, choice: str) -> None:
+    from mvdepth_cli import cost_volume as cv
+    from mvdepth_cli import native
+
+    if native.kernels() is None:
+        pytest.skip("needs the compiled kernels")
+    rng = np.random.default_rng(0)
+    ref, meas = (rng.normal(size=(24, 40, 3)).astype(np.float32) for _ in range(2))
+    homs = np.stack([np.array([[1, 0, 0.3 * d], [0, 1, 0.1], [0, 0, 1]], np.float64) for d in range(8)])
+    used = []
+    monkeypatch.setattr(cv, "COST_PATHS", {})
+    monkeypatch.setattr(cv, "faster_path", lambda runs, **k: (used.append(sorted(runs)), choice)[1])
+    spy = {"native": cv._cost_native, "opencv": cv._cost_opencv}
+    ran = []
+    monkeypatch.setattr(cv, "_cost_native", lambda *a, **k: (ran.append("native"), spy["native"](*a, **k))[1])
+    monkeypatch.setattr(cv, "_cost_opencv", lambda *a, **k: (ran.append("opencv"), spy["opencv"](*a, **k))[1])
+    first = cv.cost_volume_fast(ref, [meas], [homs], threads=1)
+    second = cv.cost_volume_fast(ref, [meas], [homs], threads=1)
+    assert used == [["native", "opencv"]]  # measured once for this shape, then cached
+    assert ran == [choice, choice]
+    cv.cost_volume_fast(ref, [meas], [homs], threads=1, planes_last=True)  # the network's layout: the kernel
+    assert ran[-1] == "native" and len(used) == 1
+    np.testing.assert_array_equal(first, second)
+    monkeypatch.setenv("MVDEPTH_COST_PATH", "opencv" if choice == "native" else "native")
+    other = cv.cost_volume_fast(ref, [meas], [homs], threads=1)
+    assert ran[-1] != choice
+    np.testing.assert_allclose(other, first, atol=1e-5)

@@ -66,4 +66,15 @@ def test_predict_without_weights_uses_the_default_model(tmp_path, scenes: list) 
                                       "--intrinsics", str(files["K"]), "--out", str(out)])
     assert result.exit_code == 0, result.output
     expected = Predictor(weights=None).predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, s.world_T_meas)
-    np.testing.assert_allclose(read_exr(out / "im0.invdepth.exr"), expected, rtol=1e-4, atol=1e-5)
+    assert Predictor(weights=None).method == "hybrid"
+    # the files hold poses and K to 9 and 6 decimals: the hybrid's per-pixel minimum may flip at a
+    # few pixels where two planes cost the same to that precision
+    close = np.isclose(read_exr(out / "im0.invdepth.exr"), expected, rtol=1e-4, atol=1e-5)
+    assert close.mean() > 0.995
+    network = tmp_path / "network"
+    assert CliRunner().invoke(cli, ["predict", *map(str, files["images"]), "--poses", str(files["poses"]),
+                                    "--intrinsics", str(files["K"]), "--out", str(network),
+                                    "--method", "network"]).exit_code == 0
+    expected = Predictor(weights=None, method="network").predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref,
+                                                                 s.world_T_meas)
+    np.testing.assert_allclose(read_exr(network / "im0.invdepth.exr"), expected, rtol=1e-4, atol=1e-5)

@@ -77,3 +77,34 @@ def test_folding_batchnorm_keeps_the_output():
         out = folded(x, c)
     for a, b in zip(ref, out):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_factored_cost_input_at_full_rank_gives_the_same_outputs() -> None:
+    from mvdepth_cli.model import MVDepthNet, factor_cost_input
+
+    torch.manual_seed(0)
+    net = MVDepthNet(n_planes=16, width=0.125).eval()
+    ref, cost = torch.randn(1, 3, 64, 64), torch.rand(1, 16, 64, 64)
+    samples = cost.flatten(2)[0].T  # (N, planes)
+    full = factor_cost_input(net, samples, 16)
+    assert full.cost_rank == 16 and full.cost_reduce.weight.shape == (16, 16, 1, 1)
+    with torch.no_grad():
+        for a, b in zip(net(ref, cost), full(ref, cost)):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_factored_cost_input_is_exact_for_costs_in_its_subspace() -> None:
+    from mvdepth_cli.model import MVDepthNet, factor_cost_input
+
+    torch.manual_seed(1)
+    net = MVDepthNet(n_planes=16, width=0.125).eval()
+    basis = torch.randn(16, 3)  # costs that live in 3 dimensions: rank 3 loses nothing
+    cost = torch.einsum("pr,brhw->bphw", basis, torch.rand(1, 3, 32, 32))
+    small = factor_cost_input(net, cost.flatten(2)[0].T, 3)
+    ref = torch.randn(1, 3, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(net(ref, cost)[0], small(ref, cost)[0], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="already factored"):
+        factor_cost_input(small, cost.flatten(2)[0].T, 2)
+    with pytest.raises(ValueError, match="cost_rank"):
+        MVDepthNet(n_planes=16, width=0.125, cost_rank=17)

@@ -151,7 +151,7 @@ def test_version_says_whether_the_compiled_kernels_run(monkeypatch):
 
     result = CliRunner().invoke(cli, ["--version"])
     assert result.exit_code == 0
-    assert result.output.strip() == f"mvdepth {__version__} (compiled kernels: {native.status()})"
+    assert result.output.strip().startswith(f"mvdepth {__version__} (compiled kernels: {native.status()}; bf16 on this CPU: ")
     if not native.available():
         assert native.status() == "not built"
         return

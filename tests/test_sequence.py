@@ -236,7 +236,7 @@ def test_frames_predicted_at_once_give_the_same_files_in_frame_order(reference, 
 
     threads_before = torch.get_num_threads()
     for workers in (1, 3):
-        predictor = Predictor(weights=weights)
+        predictor = Predictor(weights=weights, precision="auto")  # as the CLI's reference run
         real_predict, rng, order = predictor.predict_timed, random.Random(workers), []
 
         def late(*args, **kwargs):  # finishes out of order: later frames often before earlier ones
@@ -433,3 +433,10 @@ def test_bad_folders_give_one_line_errors(hand_folder: Path, tmp_path: Path, wei
     odd = write_dvmvs(tmp_path / "odd", hand_path()[:4])
     cv2.imwrite(str(odd / "images" / "00003.png"), textured_image(H // 2, W // 2))
     _assert_one_line_error(invoke("sequence", odd, "--out", out, "--weights", weights), "00003.png", "64x48")
+
+
+def test_summary_names_the_default_method_and_the_precision_chosen(reference) -> None:
+    out, _ = reference
+    model = json.loads((out / "summary.json").read_text())["model"]
+    assert model["method"] == "hybrid" and model["hybrid_window"] == 3
+    assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")

@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..predictor import METHODS
+from ..predictor import DEFAULT_METHOD, METHODS
 
 
 @click.command("predict")
@@ -20,10 +20,13 @@ from ..predictor import METHODS
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Checkpoint (default: the model shipped with mvdepth).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("."), show_default=True)
-@click.option("--method", type=click.Choice(METHODS), default="network", show_default=True,
-              help="network (MVDepthNet), planesweep (winner-take-all) or sgm (semi-global matching).")
+@click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
+              help="network (MVDepthNet alone), hybrid (the network refined by SGM near its estimate), "
+                   "planesweep (winner-take-all) or sgm (semi-global matching).")
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
-@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="fp32", show_default=True)
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,
+              help="Network precision; auto = bf16 where the CPU (AMX, AVX512-BF16) or GPU computes it natively, "
+                   "else fp32.")
 @click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=5000.0, show_default=True,
               help="Depth PNG units per metre (5000 = TUM, 1000 = millimetres).")
 def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[str, ...], weights: Path | None,

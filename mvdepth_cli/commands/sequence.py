@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from ..datasets import FORMATS
-from ..predictor import METHODS
+from ..predictor import DEFAULT_METHOD, METHODS
 
 _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "sc-inv", ".4f"),
           ("cp", "C.P. %", ".2f"), ("rmse", "RMSE m", ".4f"), ("delta1", "delta<1.25", ".4f"))
@@ -22,8 +22,9 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
                                                  "overrides the folder's own.")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Checkpoint (default: the model shipped with mvdepth).")
-@click.option("--method", type=click.Choice(METHODS), default="network", show_default=True,
-              help="network (MVDepthNet), planesweep (winner-take-all) or sgm (semi-global matching).")
+@click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
+              help="network (MVDepthNet alone), hybrid (the network refined by SGM near its estimate), "
+                   "planesweep (winner-take-all) or sgm (semi-global matching).")
 @click.option("--min-angle", type=click.FloatRange(0, 180), default=15.0, show_default=True,
               help="View-angle change (degrees) that makes a new measurement frame.")
 @click.option("--min-baseline", type=click.FloatRange(min=0), default=0.3, show_default=True,
@@ -32,7 +33,9 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="Most recent measurement frames each frame's cost volume uses.")
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True, help="Process every N-th frame.")
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
-@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), default="fp32", show_default=True)
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,
+              help="Network precision; auto = bf16 where the CPU (AMX, AVX512-BF16) or GPU computes it natively, "
+                   "else fp32.")
 @click.option("--no-resume", is_flag=True, help="Recompute frames whose outputs already exist.")
 @click.option("--point-cloud", is_flag=True,
               help="Also write S.points.ply (camera frame) and sequence.points.ply (world frame), subsampled.")

@@ -114,6 +114,13 @@ def _range(value: str) -> tuple[int, int]:
               help="Measurement frames per synthetic sample, N or N-M.")
 @click.option("--repeats", type=click.IntRange(min=1), default=1, show_default=True,
               help="Augment each generated/loaded scene this many ways (divides the data cost by it).")
+@click.option("--synthetic-clean", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
+              help="Share of generated samples rendered without noise, blur, vignetting or exposure change "
+                   "(and left out of photometric augmentation): teaches precision where photometry is good.")
+@click.option("--cost-rank", type=click.IntRange(min=1), default=None,
+              help="Mix the cost volume's planes into this many channels (a 1x1 convolution) before the 7x7 entry "
+                   "convolution: ~40 %% fewer FLOPs at 16. With --init of an unfactored checkpoint, starts from its "
+                   "weights factored by the principal directions of the training cost volumes.")
 @click.option("--no-photometric", is_flag=True, help="Switch off photometric augmentation.")
 @click.option("--no-depth-range", is_flag=True, help="Switch off depth-range augmentation.")
 @click.option("--no-flip", is_flag=True, help="Switch off flip augmentation.")
@@ -121,7 +128,7 @@ def _range(value: str) -> tuple[int, int]:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, set_lr, val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
-            no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
+            synthetic_clean, cost_rank, no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
 
     Example: mvdepth train --synthetic 200000 --out runs/small --width 0.25 --size 160x128 --precision bf16
@@ -134,6 +141,7 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
                       val_fraction=val_fraction, val_max=val_max, precision=precision, device=device, workers=workers,
                       seed=seed, checkpoint_every=checkpoint_every, val_every=val_every, plateau_after=plateau_after,
                       patience=patience, synthetic_meas=synthetic_meas, repeats=repeats,
+                      synthetic_clean=synthetic_clean, cost_rank=cost_rank,
                       augment=AugmentConfig(photometric=not no_photometric, depth_range=not no_depth_range,
                                             flips=not no_flip, zoom=not no_zoom),
                       progress=not quiet)

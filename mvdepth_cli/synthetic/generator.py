@@ -1,7 +1,7 @@
 """SceneGenerator: seeded posed RGB-D training samples (reference + measurement frames)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -47,13 +47,15 @@ class SceneGenerator:
     `n_meas` = (min, max) measurement frames per sample. `supersample` = rays per pixel side (colour
     is the box average; depth is always cast at the pixel centre); 1 by default because textures
     are mip-mapped by footprint already and 2 costs about 4x (see benchmarks/synthetic_speed.py).
-    `meas_depth` also returns the measurement frames' depth maps. The texture bank is built once
-    from `texture_seed`; a sample depends only on (seed, settings, device).
+    `meas_depth` also returns the measurement frames' depth maps. `clean` renders the same scenes
+    and cameras (same seeds) without sensor noise, blur, vignetting or exposure change between frames:
+    the photometry classical matching is at its best on. The texture bank is built once from
+    `texture_seed`; a sample depends only on (seed, settings, device).
     """
 
     def __init__(
         self, height: int = 256, width: int = 320, n_meas: tuple[int, int] = (1, 2), device: str = "cpu",
-        supersample: int = 1, texture_seed: int = 0, meas_depth: bool = False,
+        supersample: int = 1, texture_seed: int = 0, meas_depth: bool = False, clean: bool = False,
     ) -> None:
         if not (1 <= n_meas[0] <= n_meas[1]):
             raise ValueError(f"n_meas must be (min, max) with 1 <= min <= max, got {n_meas}")
@@ -63,6 +65,7 @@ class SceneGenerator:
         self.device = torch.device(device)
         self.supersample = supersample
         self.meas_depth = meas_depth
+        self.clean = clean
         self.bank = TextureBank(seed=texture_seed, device=self.device)
         yy = (torch.arange(height, dtype=torch.float32, device=self.device) - (height - 1) / 2) / (height / 2)
         xx = (torch.arange(width, dtype=torch.float32, device=self.device) - (width - 1) / 2) / (width / 2)
@@ -94,6 +97,9 @@ class SceneGenerator:
         world_T_meas = measurement_poses(rng, scene, world_T_ref, med, n)
         photo = _camera_response(rng, n + 1)
         vignette = float(rng.uniform(0.0, 0.45))
+        if self.clean:  # drawn all the same, so that the scene and cameras stay those of the seed
+            photo = [replace(p, gain_3=photo[0].gain_3, blur_px=0.0, read_noise=0.0, shot_noise=0.0) for p in photo]
+            vignette = 0.0
 
         st = SceneTensors.from_scene(scene, self.device)
         K_ss = _supersampled_K(K, s)

@@ -29,6 +29,7 @@ class PosedSample:
     world_T_ref: np.ndarray
     world_T_meas: list[np.ndarray]
     depth_m: np.ndarray
+    clean: bool = False  # rendered without sensor effects: photometric augmentation would undo that
 
 
 def resize_sample(s: PosedSample, width: int, height: int) -> PosedSample:
@@ -46,7 +47,8 @@ def resize_sample(s: PosedSample, width: int, height: int) -> PosedSample:
     if depth.shape != (height, width):
         depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
     return PosedSample(img(s.ref_rgb), [img(m) for m in s.meas_rgbs], K(s.K_ref, s.ref_rgb.shape),
-                       [K(k, m.shape) for k, m in zip(s.K_meas, s.meas_rgbs)], s.world_T_ref, s.world_T_meas, depth)
+                       [K(k, m.shape) for k, m in zip(s.K_meas, s.meas_rgbs)], s.world_T_ref, s.world_T_meas, depth,
+                       s.clean)
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,7 @@ def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Gene
         factor = float(rng.uniform(*aug.depth_scale_range))
         depth_m, poses = scale_depth_range(depth_m, [world_T_ref, *world_T_meas], factor)
         world_T_ref, world_T_meas = poses[0], poses[1:]
-    if rng is not None and aug.photometric:
+    if rng is not None and aug.photometric and not s.clean:
         ref_rgb = photometric(ref_rgb, rng)
         meas_rgbs = [photometric(m, rng) for m in meas_rgbs]
     bgr = cfg.color_order == "bgr"

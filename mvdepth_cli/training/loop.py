@@ -18,7 +18,7 @@ from tqdm import tqdm
 from ..checkpoint import ModelSettings, load_model, save_model
 from ..depth_io import write_text
 from ..errors import MvdepthError
-from ..model import MVDepthNet
+from ..model import MVDepthNet, factor_cost_input
 from .augment import AugmentConfig
 from .data import ResumableSampler, SampleConfig, SampleSet
 from .loss import multiscale_l1
@@ -52,6 +52,8 @@ class TrainConfig:
     patience: int = 3
     synthetic_meas: tuple[int, int] = (1, 3)
     repeats: int = 1
+    synthetic_clean: float = 0.0  # share of generated samples rendered without sensor effects
+    cost_rank: int | None = None  # MVDepthNet(cost_rank=): planes mixed into r channels before conv1
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     progress: bool = True
 
@@ -88,11 +90,22 @@ def _datasets(cfg: TrainConfig, settings: ModelSettings) -> tuple[SampleSet, Sam
     if cfg.synthetic <= 0:
         raise MvdepthError("no training data: give --data FOLDER and/or --synthetic N")
     n_val = max(1, int(round(cfg.synthetic * cfg.val_fraction)))
-    train = SampleSet(SyntheticSource(h, w, 0, cfg.synthetic_meas), cfg.synthetic - n_val, scfg, cfg.seed,
-                      repeats=cfg.repeats)
-    val = SampleSet(SyntheticSource(h, w, SYNTHETIC_VAL_SEED_OFFSET, cfg.synthetic_meas), min(n_val, cfg.val_max),
+    train = SampleSet(SyntheticSource(h, w, 0, cfg.synthetic_meas, clean_share=cfg.synthetic_clean),
+                      cfg.synthetic - n_val, scfg, cfg.seed, repeats=cfg.repeats)
+    val = SampleSet(SyntheticSource(h, w, SYNTHETIC_VAL_SEED_OFFSET, cfg.synthetic_meas, clean_share=cfg.synthetic_clean),
+                    min(n_val, cfg.val_max),
                     scfg, cfg.seed, augment=False)
     return train, val
+
+
+def _cost_samples(cfg: TrainConfig, settings: ModelSettings, n_samples: int = 32,
+                  every: int = 7) -> torch.Tensor:
+    """(N, planes) per-pixel plane costs of the first `n_samples` training samples (every `every`-th
+    pixel): what `factor_cost_input` takes its principal directions from."""
+    train_set, _ = _datasets(cfg, settings)
+    rows = [train_set[(0, i * train_set.repeats)]["cost"].float().flatten(1).T[::every]
+            for i in range(min(n_samples, len(train_set)))]
+    return torch.cat(rows)
 
 
 def _save_state(path: Path, model: MVDepthNet, opt, sched, iteration: int, best: float, settings: ModelSettings,
@@ -141,15 +154,22 @@ def train(cfg: TrainConfig) -> Path:
     w, h = cfg.size
     if w % 32 or h % 32:
         raise MvdepthError(f"--size {w}x{h}: width and height must be multiples of 32")
-    settings = ModelSettings(width=cfg.width, n_planes=cfg.planes, net_width_px=w, net_height_px=h)
-    model = MVDepthNet(cfg.planes, cfg.width)
+    settings = ModelSettings(width=cfg.width, n_planes=cfg.planes, net_width_px=w, net_height_px=h,
+                             cost_rank=cfg.cost_rank)
+    model = MVDepthNet(cfg.planes, cfg.width, cfg.cost_rank)
     if cfg.init is not None and not cfg.resume:
         init_model, init_settings = load_model(cfg.init)
         if (init_settings.n_planes, init_settings.width) != (cfg.planes, cfg.width):
             raise MvdepthError(f"{cfg.init}: checkpoint has planes={init_settings.n_planes}, width={init_settings.width}; "
                                f"the run asks for planes={cfg.planes}, width={cfg.width}")
+        if init_settings.cost_rank != cfg.cost_rank:
+            if init_settings.cost_rank is not None or cfg.cost_rank is None:
+                raise MvdepthError(f"{cfg.init}: checkpoint has cost_rank={init_settings.cost_rank}; the run asks for "
+                                   f"{cfg.cost_rank} (a factored network is not unfactored)")
+            init_model = factor_cost_input(init_model, _cost_samples(cfg, init_settings), cfg.cost_rank)
         model.load_state_dict(init_model.state_dict())
-        settings = ModelSettings(**{**asdict(init_settings), "net_width_px": w, "net_height_px": h})
+        settings = ModelSettings(**{**asdict(init_settings), "net_width_px": w, "net_height_px": h,
+                                    "cost_rank": cfg.cost_rank})
     model = model.to(device).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999))
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=cfg.patience)

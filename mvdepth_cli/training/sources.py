@@ -12,26 +12,37 @@ SYNTHETIC_VAL_SEED_OFFSET = 1_000_000_000
 class SyntheticSource:
     """index -> PosedSample from `mvdepth_cli.synthetic.SceneGenerator`, seeded by index (+ offset).
 
-    The generator is built lazily so the object pickles cheaply into data-loader workers.
+    `clean_share`: the share of indices (a seeded draw per index) rendered clean (no sensor noise,
+    blur, vignetting or exposure change; `SceneGenerator(clean=True)`) and left out of photometric
+    augmentation: the samples that teach the network to use a precise cost volume. The generators
+    are built lazily so the object pickles cheaply into data-loader workers.
     """
 
     def __init__(self, height: int, width: int, seed_offset: int = 0, n_meas: tuple[int, int] = (1, 3),
-                 aspect_stretch: tuple[float, float] = (0.95, 1.25)) -> None:
+                 aspect_stretch: tuple[float, float] = (0.95, 1.25), clean_share: float = 0.0) -> None:
+        if not 0.0 <= clean_share <= 1.0:
+            raise ValueError(f"clean_share must be in [0, 1], got {clean_share}")
         self.height, self.width, self.seed_offset, self.n_meas = height, width, seed_offset, n_meas
-        self.aspect_stretch = aspect_stretch
-        self._gen = None
+        self.aspect_stretch, self.clean_share = aspect_stretch, clean_share
+        self._gens: dict[bool, object] = {}
+
+    def is_clean(self, index: int) -> bool:
+        """Whether sample `index` is rendered clean (fixed by the index and the share)."""
+        return self.clean_share > 0 and \
+            float(np.random.default_rng([self.seed_offset + index, 101]).random()) < self.clean_share
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_gen": None}
+        return {**self.__dict__, "_gens": {}}
 
     def __call__(self, index: int) -> PosedSample:
-        if self._gen is None:
+        clean = self.is_clean(index)
+        if clean not in self._gens:
             from ..synthetic import SceneGenerator
 
-            self._gen = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas)
-        s = self._gen.sample(self.seed_offset + index)
+            self._gens[clean] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas, clean=clean)
+        s = self._gens[clean].sample(self.seed_offset + index)
         sample = PosedSample(s.ref_rgb, list(s.meas_rgbs), s.K, [s.K] * len(s.meas_rgbs), s.world_T_ref,
-                             list(s.world_T_meas), s.depth_m)
+                             list(s.world_T_meas), s.depth_m, clean)
         stretch = float(np.random.default_rng([self.seed_offset + index, 99]).uniform(*self.aspect_stretch))
         return stretch_vertically(sample, stretch)
 
@@ -55,4 +66,5 @@ def stretch_vertically(s: PosedSample, factor: float) -> PosedSample:
         return k
 
     return PosedSample(img(s.ref_rgb, cv2.INTER_LINEAR), [img(m, cv2.INTER_LINEAR) for m in s.meas_rgbs], K(s.K_ref),
-                       [K(k) for k in s.K_meas], s.world_T_ref, s.world_T_meas, img(s.depth_m, cv2.INTER_NEAREST))
+                       [K(k) for k in s.K_meas], s.world_T_ref, s.world_T_meas, img(s.depth_m, cv2.INTER_NEAREST),
+                       s.clean)

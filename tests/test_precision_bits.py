@@ -1,0 +1,137 @@
+"""The pieces of the precision work: depth-edge masks, clean generated scenes (and their share in
+training), the Middlebury pair reader with its PFM ground truth, and the protocol's per-view scoring."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mvdepth_cli.datasets.middlebury import read_pair, read_pairs
+from mvdepth_cli.depth_io import read_pfm
+from mvdepth_cli.errors import MvdepthError
+from mvdepth_cli.metrics import cp_off_edges, depth_edge_mask, mean_metrics
+from mvdepth_cli.protocol import View, score_frame
+from mvdepth_cli.synthetic import SceneGenerator
+from mvdepth_cli.training.data import SampleConfig, make_training_tensors
+from mvdepth_cli.training.sources import SyntheticSource
+
+
+def test_edge_mask_marks_pixels_within_the_radius_of_a_jump_only() -> None:
+    gt = np.full((20, 30), 2.0, np.float32)
+    gt[:, 15:] = 2.2  # inverse depth 0.5 vs 0.4545: a 10 % jump between columns 14 and 15
+    near = depth_edge_mask(gt, jump=0.05, radius=3)
+    assert near[:, 11:19].all() and not near[:, :11].any() and not near[:, 19:].any()  # edge columns 14, 15 +- 3
+    # a 4 % step is not an edge; nor is the border of unknown depth
+    gt2 = np.full((10, 10), 2.0, np.float32)
+    gt2[:, 5:] = 2.08
+    gt2[:3] = 0.0
+    assert not depth_edge_mask(gt2, jump=0.05, radius=3).any()
+    assert depth_edge_mask(gt, radius=0).sum() == 2 * 20  # the pair of columns itself
+
+
+def test_cp_off_edges_scores_only_pixels_away_from_edges() -> None:
+    gt = np.full((20, 30), 2.0, np.float32)
+    gt[:, 15:] = 3.0
+    pred = gt.copy()
+    pred[:, 13:17] = 10.0  # wrong only at the edge
+    assert cp_off_edges(pred, gt) == 100.0
+    rows = [{**{k: 1.0 for k in ("l1_rel", "l1_inv", "sc_inv", "cp", "abs_rel", "sq_rel", "rmse", "rmse_log",
+                                 "delta1", "delta2", "delta3", "density")}, "n_pixels": 1, "cp_off_edges": v}
+            for v in (50.0, 70.0)]
+    assert mean_metrics(rows)["cp_off_edges"] == 60.0
+
+
+def test_score_frame_resizes_and_adds_the_edge_column() -> None:
+    gt = np.full((512, 640), 4.0, np.float32)
+    m = score_frame(np.full((128, 160), 0.25, np.float32), gt)
+    assert m["cp"] == 100.0 and m["cp_off_edges"] == 100.0 and m["n_pixels"] == 320 * 256
+
+
+def test_clean_scenes_share_scene_and_cameras_but_not_sensor_effects() -> None:
+    noisy = SceneGenerator(height=48, width=64, n_meas=(2, 2)).sample(10_000_123)
+    clean = SceneGenerator(height=48, width=64, n_meas=(2, 2), clean=True).sample(10_000_123)
+    np.testing.assert_array_equal(noisy.depth_m, clean.depth_m)
+    np.testing.assert_array_equal(noisy.world_T_meas[0], clean.world_T_meas[0])
+    assert not np.array_equal(noisy.ref_rgb, clean.ref_rgb)
+    # no noise: rendering the same seed twice clean is identical, and flat regions have no grain
+    again = SceneGenerator(height=48, width=64, n_meas=(2, 2), clean=True).sample(10_000_123)
+    np.testing.assert_array_equal(clean.ref_rgb, again.ref_rgb)
+
+
+def test_clean_share_of_a_synthetic_source_and_no_photometric_augmentation_for_clean_samples() -> None:
+    src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), clean_share=0.5)
+    flags = [src.is_clean(i) for i in range(400)]
+    assert 0.4 < np.mean(flags) < 0.6 and flags == [src.is_clean(i) for i in range(400)]
+    i = flags.index(True)
+    sample = src(i)
+    assert sample.clean
+    cfg = SampleConfig(width=64, height=48)
+    a = make_training_tensors(sample, cfg, np.random.default_rng(0))
+    b = make_training_tensors(sample, cfg, np.random.default_rng(0))
+    np.testing.assert_array_equal(a["ref"].numpy(), b["ref"].numpy())
+    with pytest.raises(ValueError, match="clean_share"):
+        SyntheticSource(48, 64, clean_share=1.5)
+    assert not any(SyntheticSource(48, 64).is_clean(i) for i in range(50))
+
+
+def _pfm(path, array, little=True) -> None:
+    h, w = array.shape
+    raster = np.ascontiguousarray(array[::-1]).astype("<f4" if little else ">f4").tobytes()
+    path.write_bytes(f"Pf\n{w} {h}\n{-1.0 if little else 1.0}\n".encode() + raster)
+
+
+def test_pfm_round_trip_both_byte_orders_and_bad_files(tmp_path) -> None:
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    a[0, 0] = np.inf
+    for little in (True, False):
+        _pfm(tmp_path / "d.pfm", a, little)
+        np.testing.assert_array_equal(read_pfm(tmp_path / "d.pfm"), a)
+    (tmp_path / "bad.pfm").write_bytes(b"P5\n4 3\n255\n" + bytes(12))
+    with pytest.raises(MvdepthError, match="bad.pfm: not a PFM"):
+        read_pfm(tmp_path / "bad.pfm")
+    (tmp_path / "cut.pfm").write_bytes(b"Pf\n4 3\n-1.0\n" + bytes(20))
+    with pytest.raises(MvdepthError, match="cut.pfm: PFM raster is cut off"):
+        read_pfm(tmp_path / "cut.pfm")
+
+
+def _pair_folder(folder, disp=8.0) -> None:
+    import cv2
+
+    folder.mkdir(parents=True)
+    img = (np.random.default_rng(0).random((30, 40, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(folder / "im0.png"), img)
+    cv2.imwrite(str(folder / "im1.png"), img)
+    (folder / "calib.txt").write_text("cam0=[100 0 20; 0 100 15; 0 0 1]\ncam1=[100 0 22; 0 100 15; 0 0 1]\n"
+                                      "doffs=2\nbaseline=200\nwidth=40\nheight=30\n")
+    d = np.full((30, 40), disp, np.float32)
+    d[0, 0] = np.inf
+    _pfm(folder / "disp0GT.pfm", d)
+
+
+def test_middlebury_pair_depth_poses_and_intrinsics(tmp_path) -> None:
+    _pair_folder(tmp_path / "Scene")
+    pair = read_pair(tmp_path / "Scene")
+    # depth = 0.2 m * 100 px / (8 + 2) px = 2 m; unknown disparity -> 0
+    assert pair.depth_m[5, 5] == pytest.approx(2.0) and pair.depth_m[0, 0] == 0.0
+    assert pair.world_T_meas[0, 3] == pytest.approx(0.2) and pair.K_meas[0, 2] == 22.0
+    assert [p.name for p in read_pairs(tmp_path)] == ["Scene"]
+    view = View(pair.name, pair.ref_rgb, [pair.meas_rgb], [pair.K_ref, pair.K_meas], pair.world_T_ref,
+                [pair.world_T_meas], pair.depth_m)
+    assert view.Ks[1][0, 2] == 22.0
+
+
+def test_middlebury_bad_calibration_names_the_file(tmp_path) -> None:
+    _pair_folder(tmp_path / "S")
+    (tmp_path / "S" / "calib.txt").write_text("cam0=[100 0 20; 0 100 15]\ncam1=[100 0 22; 0 100 15; 0 0 1]\n"
+                                              "doffs=2\nbaseline=200\n")
+    with pytest.raises(MvdepthError, match=r"calib.txt: 'cam0' has 6 numbers"):
+        read_pair(tmp_path / "S")
+    with pytest.raises(MvdepthError, match="no Middlebury pair folders"):
+        read_pairs(tmp_path / "S" / "nowhere")
+
+
+def test_train_accepts_a_clean_share(tmp_path) -> None:
+    from mvdepth_cli.cli import cli
+
+    result = CliRunner().invoke(cli, ["train", "--help"])
+    assert "--synthetic-clean" in result.output
