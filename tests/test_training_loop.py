@@ -101,3 +101,25 @@ def test_two_process_gloo_run_keeps_ranks_identical(tmp_path):
     spread = [r for r in rows if "ddp_weight_spread" in r]
     assert spread and spread[-1]["world_size"] == 2 and spread[-1]["ddp_weight_spread"] == 0.0
     assert (out / "last.safetensors").exists()
+
+
+def test_init_from_an_unfactored_checkpoint_factors_it_and_trains(tmp_path):
+    from mvdepth_cli.checkpoint import load_model
+
+    base = tmp_path / "base"
+    r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(base), "--iterations", "1", "--val-every", "1",
+                                 "--checkpoint-every", "1"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    small = tmp_path / "small"
+    r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(small), "--iterations", "2", "--val-every", "2",
+                                 "--checkpoint-every", "2", "--init", str(base / "last.safetensors"),
+                                 "--cost-rank", "8", "--synthetic-clean", "0.5"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    model, settings = load_model(small / "last.safetensors")
+    assert settings.cost_rank == 8 and model.cost_reduce.weight.shape == (8, 64, 1, 1)
+    config = json.loads((small / "config.json").read_text())
+    assert config["cost_rank"] == 8 and config["synthetic_clean"] == 0.5
+    # a factored checkpoint is not unfactored
+    r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(tmp_path / "back"), "--iterations", "1",
+                                 "--init", str(small / "last.safetensors")])
+    assert r.exit_code != 0 and "cost_rank=8" in r.output and not (tmp_path / "back").exists()

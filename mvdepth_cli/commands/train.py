@@ -33,7 +33,7 @@ def _finite_or_none(ctx: click.Context, param: click.Parameter, value: float | N
 
 
 def check_before_writing(data: list[Path], synthetic: int, init: Path | None, out: Path, resume: bool,
-                         planes: int, width: float) -> None:
+                         planes: int, width: float, cost_rank: int | None = None) -> None:
     """Refuse bad inputs before the run folder is made: no data, --init weights that cannot be read
     or do not fit the network asked for, a --resume state that cannot be read, --data folders that
     cannot be read, have no ground-truth depth or hold a bad image or depth file (headers checked).
@@ -51,6 +51,9 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
         if (settings.n_planes, settings.width) != (planes, width):
             raise file_error(init, f"checkpoint has planes={settings.n_planes}, width={settings.width}; the run "
                                    f"asks for planes={planes}, width={width} (give --planes and --width to match)")
+        if settings.cost_rank is not None and settings.cost_rank != cost_rank:
+            raise file_error(init, f"checkpoint has cost_rank={settings.cost_rank}; the run asks for {cost_rank} "
+                                   f"(give --cost-rank {settings.cost_rank}: a factored network is not unfactored)")
     if resume:
         state_path = out / "last.pt"
         if not state_path.is_file():
@@ -135,7 +138,7 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
     """
     from ..training.loop import TrainConfig, train
 
-    check_before_writing(list(data), synthetic, init, out, resume, planes, width)
+    check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank)
     cfg = TrainConfig(out=out, data=list(data), synthetic=synthetic, iterations=iterations, batch_size=batch_size,
                       lr=lr, planes=planes, width=width, size=size, init=init, resume=resume, set_lr=set_lr,
                       val_fraction=val_fraction, val_max=val_max, precision=precision, device=device, workers=workers,
