@@ -429,13 +429,13 @@ def _windowed_rows(total_pe: np.ndarray, d: int, inv_depths_d: np.ndarray, prior
     return np.where(on_edge | flat, prior_p, out).astype(np.float32)
 
 
-def hybrid_spread(cost_dhw: np.ndarray) -> float:
+def hybrid_spread(cost_dhw: np.ndarray, threads: int | None = None) -> float:
     """The hybrid's cost scale: `cost_spread` over every other row and column (a quarter of the
     pixels: the median barely moves, and the per-pixel medians are the costliest step), its mean
     where the median is 0."""
     sub_dhw = np.ascontiguousarray(cost_dhw[:, ::2, ::2], dtype=np.float32)
     if native.kernels() is not None:
-        spreads = _native_rows(sub_dhw, _workers(None), spreads=True)[1]
+        spreads = _native_rows(sub_dhw, _workers(threads), spreads=True)[1]
     else:
         spreads = _spreads_p(_pixel_rows(sub_dhw).numpy(), sub_dhw.shape[0])
     spread = float(np.median(spreads))
@@ -472,7 +472,7 @@ def hybrid_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, prior_i
         rows_pe[:, :d] = cost_hwd.reshape(h * w, d)
     else:
         rows_pe[:, :d] = cost_dhw.reshape(d, h * w).T
-    spread = hybrid_spread(cost_dhw)
+    spread = hybrid_spread(cost_dhw, threads)
     p1, p2 = p1_factor * spread, p2_factor * spread
     if native.kernels() is not None:
         totals = _sweep_native(rows_pe, h, w, p1, p2, directions, min(_workers(threads), 2))

@@ -131,8 +131,9 @@ def _metric_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None, min
 
 def depth_edge_mask(gt_depth: np.ndarray, jump: float = EDGE_JUMP, radius: int = EDGE_RADIUS_PX) -> np.ndarray:
     """Bool (H, W): pixels within `radius` px (Euclidean) of a ground-truth depth edge, i.e. a pair of
-    4-neighbours, both with valid depth (finite, > 0), whose inverse depths differ by more than
-    `jump` of the smaller one. What is left out is where "away from depth edges" is scored."""
+    4-neighbours whose inverse depths differ by more than `jump` of the smaller one, or of which one
+    has depth (finite, > 0) and the other none (holes in measured depth sit at occlusions and
+    discontinuities). What is left out is where "away from depth edges" is scored."""
     gt = np.asarray(gt_depth, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(np.isfinite(gt) & (gt > 0), 1.0 / gt, np.nan)
@@ -141,7 +142,7 @@ def depth_edge_mask(gt_depth: np.ndarray, jump: float = EDGE_JUMP, radius: int =
                  ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
         ia, ib = inv[a], inv[b]
         with np.errstate(invalid="ignore"):
-            step = np.abs(ia - ib) > jump * np.minimum(ia, ib)  # NaN (invalid) compares False
+            step = (np.abs(ia - ib) > jump * np.minimum(ia, ib)) | (np.isnan(ia) != np.isnan(ib))
         edge[a] |= step
         edge[b] |= step
     if radius <= 0 or not edge.any():

@@ -162,7 +162,8 @@ def _model_info(predictor: Predictor, weights: str | Path | None, own_predictor:
                     h.update(block)
             digest = h.hexdigest()[:16]
         info.update(weights=None if path is None else ("default" if path == DEFAULT_WEIGHTS else path.name),
-                    weights_sha256=digest, source=s.source, width=s.width, precision=predictor.precision,
+                    weights_sha256=digest, source=s.source, width=s.width, cost_rank=s.cost_rank,
+                    precision=predictor.precision,
                     precision_reason=predictor.precision_reason)
         if predictor.method == "hybrid":
             info.update(hybrid_window=predictor.hybrid_window, sgm_p1=predictor.sgm_p1, sgm_p2=predictor.hybrid_p2)

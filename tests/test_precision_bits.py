@@ -21,11 +21,13 @@ def test_edge_mask_marks_pixels_within_the_radius_of_a_jump_only() -> None:
     gt[:, 15:] = 2.2  # inverse depth 0.5 vs 0.4545: a 10 % jump between columns 14 and 15
     near = depth_edge_mask(gt, jump=0.05, radius=3)
     assert near[:, 11:19].all() and not near[:, :11].any() and not near[:, 19:].any()  # edge columns 14, 15 +- 3
-    # a 4 % step is not an edge; nor is the border of unknown depth
+    # a 4 % step is not an edge; the border of unknown depth is
     gt2 = np.full((10, 10), 2.0, np.float32)
     gt2[:, 5:] = 2.08
-    gt2[:3] = 0.0
     assert not depth_edge_mask(gt2, jump=0.05, radius=3).any()
+    gt2[:3] = 0.0
+    near2 = depth_edge_mask(gt2, jump=0.05, radius=1)
+    assert near2[1:4].all() and not near2[5:].any()
     assert depth_edge_mask(gt, radius=0).sum() == 2 * 20  # the pair of columns itself
 
 
