@@ -119,6 +119,8 @@ def _check_state(path: Path, state: dict[str, torch.Tensor], settings: ModelSett
         if tuple(state[k].shape) != tuple(shape):
             raise file_error(path, f"tensor '{k}' has shape {tuple(state[k].shape)}, expected {tuple(shape)} "
                                    f"for width={settings.width}, planes={settings.n_planes}")
+        if state[k].is_floating_point() and not bool(torch.isfinite(state[k]).all()):
+            raise file_error(path, f"tensor '{k}' holds NaN or infinite weights (a diverged training run?)")
 
 
 def _build(path: Path, state: dict[str, torch.Tensor], settings: ModelSettings) -> MVDepthNet:
@@ -217,6 +219,12 @@ def average_models(paths: Sequence[str | Path]) -> tuple[MVDepthNet, ModelSettin
     """
     if len(paths) < 2:
         raise MvdepthError(f"need at least two checkpoints to average, got {len(paths)}")
+    seen: dict[Path, Path] = {}
+    for path in map(Path, paths):
+        key = path.resolve()
+        if key in seen:
+            raise file_error(path, f"is given twice (as {seen[key]} too): each checkpoint is averaged once")
+        seen[key] = path
     first_path = Path(paths[0])
     model, settings = load_model(first_path)
     sums = {k: v.double().clone() for k, v in model.state_dict().items() if v.is_floating_point()}

@@ -151,3 +151,27 @@ def test_average_cli_writes_a_loadable_model_and_refuses_mixed_networks(tmp_path
     assert not (tmp_path / "bad.safetensors").exists()
     r = CliRunner().invoke(cli, ["average", str(tmp_path / "0.safetensors"), "--out", str(tmp_path / "one.safetensors")])
     assert r.exit_code != 0 and "at least two" in r.output
+
+
+def test_average_refuses_a_file_twice_nan_weights_and_an_out_among_its_inputs(tmp_path):
+    from click.testing import CliRunner
+
+    from mvdepth_cli.cli import cli
+
+    for k in range(2):
+        _saved(tmp_path / f"{k}.safetensors", k)
+    a, b = str(tmp_path / "0.safetensors"), str(tmp_path / "1.safetensors")
+    r = CliRunner().invoke(cli, ["average", a, a, "--out", str(tmp_path / "avg.safetensors")])
+    assert r.exit_code != 0 and "given twice" in r.output and not (tmp_path / "avg.safetensors").exists()
+    before = (tmp_path / "1.safetensors").read_bytes()
+    r = CliRunner().invoke(cli, ["average", a, b, "--out", b])
+    assert r.exit_code != 0 and "would overwrite it" in r.output
+    assert (tmp_path / "1.safetensors").read_bytes() == before
+    model = MVDepthNet(64, 0.125)
+    with torch.no_grad():
+        model.conv1[0].weight[0, 0, 0, 0] = float("nan")
+    save_model(tmp_path / "nan.safetensors", model, ModelSettings(width=0.125))
+    with pytest.raises(MvdepthError, match=r"nan.safetensors: tensor 'conv1.0.weight' holds NaN"):
+        load_model(tmp_path / "nan.safetensors")
+    r = CliRunner().invoke(cli, ["average", a, str(tmp_path / "nan.safetensors"), "--out", str(tmp_path / "x.safetensors")])
+    assert r.exit_code != 0 and "NaN" in r.output and "Traceback" not in r.output

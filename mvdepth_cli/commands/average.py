@@ -16,7 +16,10 @@ def command(checkpoints: tuple[Path, ...], out: Path) -> None:
     Example: mvdepth average runs/a/checkpoints/iter-002[0-4]*.safetensors --out runs/a/averaged.safetensors
     """
     from ..checkpoint import average_models, save_model
+    from ..errors import file_error
 
+    if any(out.resolve() == c.resolve() for c in checkpoints):
+        raise file_error(out, "is one of the checkpoints to average: --out would overwrite it; name another file")
     model, settings = average_models(list(checkpoints))
     save_model(out, model, settings)
     click.echo(f"averaged {len(checkpoints)} checkpoints -> {out}")
