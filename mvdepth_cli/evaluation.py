@@ -211,6 +211,11 @@ def evaluate_paths(pred: str | Path, gt: str | Path, *, gt_scale: float = 5000.0
     try:
         frames = _evaluate_pairs(matching, pred_kind, gt_scale, pred_scale, min_depth, max_depth, resize,
                                  allow_aspect_change, gt_invalid, maps_dir, written, progress)
+        if frames and not any(f.metrics["n_pixels"] for f in frames):
+            n_gt = sum(1 for f in frames if f.metrics["density"] == f.metrics["density"])  # not NaN
+            why = ("no prediction is valid where the ground truth is" if n_gt else
+                   f"no ground-truth pixel lies within {min_depth:g}-{max_depth:g} m (check --gt-scale)")
+            raise MvdepthError(f"{gt}: no pixel could be scored in any of the {len(frames)} frames: {why}")
     except BaseException:  # a bad file part-way: leave no error maps of a run that gave no result
         for path in written:
             path.unlink(missing_ok=True)

@@ -197,14 +197,19 @@ def test_plain_exr_needs_kind_and_unwritable_json(tmp_path: Path) -> None:
     _assert_one_line_error(_run(pred, gt, "--pred-kind", "invdepth", "--json", out), str(out), "cannot write")
 
 
-def test_all_invalid_prediction_gives_null_json(tmp_path: Path) -> None:
+def test_no_scorable_pixel_in_any_frame_is_an_error(tmp_path: Path) -> None:
+    # every prediction invalid: once null metrics and exit 0; now one line, a non-zero exit, no JSON
     gt = _gt_png(tmp_path / "g.png", np.ones((2, 2)))
     pred = tmp_path / "s.invdepth.exr"
     depth_io.write_exr(pred, np.zeros((2, 2)))
-    result = _run(pred, gt, "--gt-scale", 1000, "--json", tmp_path / "m.json")
-    assert result.exit_code == 0, result.output
-    summary = json.loads((tmp_path / "m.json").read_text())
-    assert summary["density"] == 0.0 and summary["l1_rel"] is None and summary["n_pixels"] == 0
+    result = _run(pred, gt, "--gt-scale", 1000, "--json", tmp_path / "m.json", "--error-maps", tmp_path / "maps")
+    assert result.exit_code != 0 and "no prediction is valid where the ground truth is" in result.output
+    assert len(result.output.strip().splitlines()) == 1 and "Traceback" not in result.output
+    assert not (tmp_path / "m.json").exists() and not (tmp_path / "maps").exists()
+    # ground truth out of range for the scale given (millimetres read as 1/5000 m)
+    depth_io.write_exr(pred, np.full((2, 2), 0.5))
+    result = _run(pred, gt, "--gt-scale", 5e6)
+    assert result.exit_code != 0 and "check --gt-scale" in result.output
 
 
 def test_error_maps_written(tmp_path: Path) -> None:
