@@ -137,11 +137,11 @@ class Predictor:
     """Inverse depth of a reference image from measurement images with known poses and intrinsics.
 
     weights: a checkpoint path (the project's safetensors or the authors' .pth.tar), None = the
-    default model shipped with the package. method: "network" (MVDepthNet alone), "hybrid" (the
-    network's estimate refined by semi-global matching over the same cost volume within
-    +-`hybrid_window` planes of it, P2 = `hybrid_p2` x the cost spread: `classical.hybrid_inverse_depth`), "planesweep" (winner-take-all
-    after box aggregation) or "sgm" (semi-global matching over the planes); the classical methods
-    need no weights. precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device
+    default model shipped with the package. method: "hybrid" (the default: the network's estimate
+    refined by semi-global matching over the same cost volume within +-`hybrid_window` planes of
+    it, P2 = `hybrid_p2` x the cost spread; `classical.hybrid_inverse_depth`), "network"
+    (MVDepthNet alone), "planesweep" (winner-take-all after box aggregation) or "sgm" (semi-global
+    matching over the planes); the classical methods need no weights. precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device
     computes it natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one
     chosen and `precision_reason` why.
     threads: torch intra-op and cost-volume threads (process-wide torch setting; None = leave as is).
