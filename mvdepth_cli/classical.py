@@ -31,9 +31,11 @@ SGM_PATHS: dict[int, tuple[tuple[int, int], ...]] = {
 }
 
 
-def _check_volume(cost_dhw: np.ndarray, inv_depths_d: np.ndarray | None = None) -> np.ndarray:
-    """float32 (D, H, W) view of the cost; raises ValueError on a bad shape or non-finite costs."""
-    cost_dhw = np.ascontiguousarray(cost_dhw, dtype=np.float32)
+def _check_volume(cost_dhw: np.ndarray, inv_depths_d: np.ndarray | None = None,
+                  contiguous: bool = True) -> np.ndarray:
+    """float32 (D, H, W) of the cost (C-contiguous, unless `contiguous` is False: then any layout, e.g.
+    a view of planes-last memory, as it is); raises ValueError on a bad shape or non-finite costs."""
+    cost_dhw = np.ascontiguousarray(cost_dhw, dtype=np.float32) if contiguous else np.asarray(cost_dhw, np.float32)
     if cost_dhw.ndim != 3 or min(cost_dhw.shape) < 1:
         raise ValueError(f"cost volume must be (D, H, W), got shape {cost_dhw.shape}")
     if inv_depths_d is not None and np.shape(inv_depths_d) != (cost_dhw.shape[0],):
@@ -107,12 +109,16 @@ def _spreads_p(cost_pd: np.ndarray, n: int | None = None) -> np.ndarray:
     return 0.5 * (sorted_pd[:, (n - 1) // 2] + sorted_pd[:, n // 2]) - sorted_pd[:, 0]
 
 
+def _pixel_spreads(cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
+    """Per pixel (median over planes - min over planes) of a C-contiguous (D, H, W) volume -> (H*W,)."""
+    if native.kernels() is not None:
+        return _native_rows(cost_dhw, _workers(threads), spreads=True)[1]
+    return _spreads_p(_pixel_rows(cost_dhw).numpy(), cost_dhw.shape[0])
+
+
 def cost_spread(cost_dhw: np.ndarray) -> float:
     """s = median over pixels of (median over planes - min over planes), in cost units (>= 0)."""
-    cost_dhw = _check_volume(cost_dhw)
-    if native.kernels() is not None:
-        return float(np.median(_native_rows(cost_dhw, _workers(None), spreads=True)[1]))
-    return float(np.median(_spreads_p(_pixel_rows(cost_dhw).numpy(), cost_dhw.shape[0])))
+    return float(np.median(_pixel_spreads(_check_volume(cost_dhw))))
 
 
 def _schedule(h: int, w: int, directions: Sequence[tuple[int, int]]) -> tuple[torch.Tensor, list[list[int]]]:
@@ -313,17 +319,24 @@ def sgm_aggregate(cost_dhw: np.ndarray, p1: float, p2: float, paths: int = 8,
     _check_threads(threads)
     d, h, w = cost_dhw.shape
     directions = _directions(paths, directions)
+    cost_pe = _native_rows(cost_dhw, _workers(threads), spreads=False)[0] if native.kernels() is not None \
+        else _pixel_rows(cost_dhw).numpy()
+    total_pe = _aggregate_rows(cost_pe, h, w, float(p1), float(p2), directions, threads)
+    return cv2.transpose(total_pe)[:d].reshape(d, h, w)  # rows 0..D-1 of the transpose: contiguous
+
+
+def _aggregate_rows(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
+                    directions: Sequence[tuple[int, int]], threads: int | None) -> np.ndarray:
+    """The SGM aggregation of pixel rows (`_pixel_rows` as numpy) -> (H*W, D+1) float32: the compiled
+    raster passes summed where they were built, else `_sweep` (one thread unless `threads`)."""
     if native.kernels() is not None:
-        cost_pe, _ = _native_rows(cost_dhw, _workers(threads), spreads=False)
-        totals = _sweep_native(cost_pe, h, w, float(p1), float(p2), directions, min(_workers(threads), 2))
+        totals = _sweep_native(cost_pe, h, w, p1, p2, directions, min(_workers(threads), 2))
         total_pe = totals[0]
         for other in totals[1:]:
             np.add(total_pe, other, out=total_pe)
-    else:
-        cost_pe = _pixel_rows(cost_dhw)
-        with _torch_threads(1 if threads is None else threads):
-            total_pe = _sweep(cost_pe, h, w, float(p1), float(p2), directions).numpy()
-    return cv2.transpose(total_pe)[:d].reshape(d, h, w)  # rows 0..D-1 of the transpose: contiguous
+        return total_pe
+    with _torch_threads(1 if threads is None else threads):
+        return _sweep(torch.from_numpy(cost_pe), h, w, p1, p2, directions).numpy()
 
 
 def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor: float = 2.0,
@@ -433,11 +446,7 @@ def hybrid_spread(cost_dhw: np.ndarray, threads: int | None = None) -> float:
     """The hybrid's cost scale: `cost_spread` over every other row and column (a quarter of the
     pixels: the median barely moves, and the per-pixel medians are the costliest step), its mean
     where the median is 0."""
-    sub_dhw = np.ascontiguousarray(cost_dhw[:, ::2, ::2], dtype=np.float32)
-    if native.kernels() is not None:
-        spreads = _native_rows(sub_dhw, _workers(threads), spreads=True)[1]
-    else:
-        spreads = _spreads_p(_pixel_rows(sub_dhw).numpy(), sub_dhw.shape[0])
+    spreads = _pixel_spreads(np.ascontiguousarray(cost_dhw[:, ::2, ::2], dtype=np.float32), threads)
     spread = float(np.median(spreads))
     return spread if spread > 0.0 else float(spreads.mean())
 
@@ -453,31 +462,13 @@ def hybrid_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, prior_i
     plane, and the prior where the volume carries no information. A (D, H, W) view of (H, W, D)
     memory (`Predictor.cost_volume`'s layout for the network) is read without a transposing copy.
     """
-    cost_dhw = np.asarray(cost_dhw, np.float32)
-    if cost_dhw.ndim != 3 or min(cost_dhw.shape) < 1:
-        raise ValueError(f"cost volume must be (D, H, W), got shape {cost_dhw.shape}")
+    cost_dhw = _check_volume(cost_dhw, inv_depths_d, contiguous=False)
     d, h, w = cost_dhw.shape
-    if np.shape(inv_depths_d) != (d,):
-        raise ValueError(f"need one inverse depth per plane ({d}), got shape {np.shape(inv_depths_d)}")
-    if not np.isfinite(cost_dhw).all():
-        raise ValueError("cost volume has non-finite values")
     _check_penalties(p1_factor, p2_factor)
     _check_threads(threads)
     prior = _check_prior(prior_inv_hw, h, w, window)
     directions = _directions(paths, None)
-    cost_hwd = cost_dhw.transpose(1, 2, 0)
-    rows_pe = np.empty((h * w, d + 1), np.float32)
-    rows_pe[:, d] = np.inf
-    if cost_hwd.flags.c_contiguous:  # planes-last memory is already one row of costs per pixel
-        rows_pe[:, :d] = cost_hwd.reshape(h * w, d)
-    else:
-        rows_pe[:, :d] = cost_dhw.reshape(d, h * w).T
+    rows_pe = _pixel_rows(cost_dhw).numpy()  # from planes-last memory a plain copy, not a transposing one
     spread = hybrid_spread(cost_dhw, threads)
-    p1, p2 = p1_factor * spread, p2_factor * spread
-    if native.kernels() is not None:
-        totals = _sweep_native(rows_pe, h, w, p1, p2, directions, min(_workers(threads), 2))
-        total_pe = totals[0] if len(totals) == 1 else np.add(totals[0], totals[1], out=totals[0])
-    else:
-        with _torch_threads(1 if threads is None else threads):
-            total_pe = _sweep(torch.from_numpy(rows_pe), h, w, p1, p2, directions).numpy()
+    total_pe = _aggregate_rows(rows_pe, h, w, p1_factor * spread, p2_factor * spread, directions, threads)
     return _windowed_rows(total_pe, d, inv_depths_d, prior.reshape(-1), int(window)).reshape(h, w)
