@@ -29,13 +29,13 @@ import torch
 
 from mvdepth_cli import cost_volume as cost_volume_module, native
 from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
-from mvdepth_cli.classical import planesweep_inverse_depth, sgm_inverse_depth
+from mvdepth_cli.classical import hybrid_statistics, planesweep_inverse_depth, sgm_inverse_depth
 from mvdepth_cli.cost_volume import cost_volume_fast, cost_volume_torch, normalize_image
 from mvdepth_cli.flops import EXCLUDED, count_flops
 from mvdepth_cli.geometry import inverse_depth_planes, make_K, plane_homographies, pose_from_tq, relative_pose
 from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.hardware import cpu_bf16, resolve_precision
-from mvdepth_cli.predictor import DEFAULT_METHOD, Predictor
+from mvdepth_cli.predictor import DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, Predictor
 from mvdepth_cli.sequence import run_sequence
 from mvdepth_cli.sequence_stream import FrameWorkers, plan_workers
 
@@ -136,10 +136,15 @@ def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
 
 
 def bench_model(name: str, weights: Path | None, precision: str, scene: dict, args: argparse.Namespace,
-                gemm: dict, compile: bool = False, method: str = "network") -> tuple[dict, Predictor]:
-    """Median cost-volume / network / end-to-end times of `Predictor.predict`, FLOPs and FLOP bound.
-    For the hybrid, "network ms" includes its SGM step (the FLOP bound counts the network only)."""
-    p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method)
+                gemm: dict, compile: bool = False, method: str = "network",
+                hybrid_window: int | None = None) -> tuple[dict, Predictor]:
+    """Median cost-volume / network / refine / end-to-end times of `Predictor.predict`, FLOPs and FLOP
+    bound (of the network only). hybrid_window: the hybrid with that window for every image (and its
+    rule's P2 for it) instead of the window its rule picks for this scene."""
+    p2 = None if hybrid_window is None else {HYBRID_CLEAN[0]: HYBRID_CLEAN[1], HYBRID_NOISY[0]: HYBRID_NOISY[1]}.get(
+        hybrid_window)
+    p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method,
+                  hybrid_window=hybrid_window, hybrid_p2=p2)
     call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
     t_first = time.perf_counter()
     call()
@@ -158,10 +163,15 @@ def bench_model(name: str, weights: Path | None, precision: str, scene: dict, ar
         h, w = p.net_height, p.net_width  # the network runs at its checkpoint's size (the input is resized)
         flops = count_flops(net, torch.empty(1, 3, h, w), torch.empty(1, s.n_planes, h, w)).flops
     bound_ms = flops / (gemm[p.precision]["best"] * 1e9) * 1e3
+    if method == "hybrid":
+        ref_norm, cost = p.cost_volume(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
+        window = p.hybrid_choice(hybrid_statistics(np.ascontiguousarray(cost))[1])[0]
+        method = f"hybrid{'' if hybrid_window is None else '+-' + str(window)}"
     row = {"model": name, "method": method, "cost_rank": s.cost_rank, "precision_asked": precision,
            "precision_reason": p.precision_reason, "width": s.width, "net_size": f"{w}x{h}", "precision": p.precision, "compiled": compile,
            "fused_layers": p.n_fused,
            "flops": flops, "cost_volume_ms": med["cost_volume_ms"], "network_ms": med["network_ms"],
+           "refine_ms": med["refine_ms"],
            "predict_ms": med["wall_ms"], "fps": 1e3 / med["wall_ms"], "flop_bound_ms": bound_ms,
            "x_flop_bound": med["network_ms"] / bound_ms, "first_call_s": first_s}
     return row, p
@@ -287,24 +297,27 @@ def main() -> None:
         full_w = save_model(tmp / "full.safetensors", MVDepthNet(N_PLANES, 1.0), ModelSettings(width=1.0))
         print(f"default model: {res['default_weights']}; before = the previous default's network (width 0.25, "
               f"unfactored, random weights); full model: random width 1.0")
-        print(f"{'model':8s} {'method':8s} {'net':7s} {'prec':5s} {'GFLOP':>7s} {'cost ms':>8s} {'net ms':>8s} "
-              f"{'predict ms':>10s} {'FPS':>6s} {'bound ms':>9s} {'x bound':>8s}")
+        print(f"{'model':8s} {'method':10s} {'net':7s} {'prec':5s} {'GFLOP':>7s} {'cost ms':>8s} {'net ms':>8s} "
+              f"{'refine ms':>9s} {'predict ms':>10s} {'FPS':>6s} {'bound ms':>9s} {'x bound':>8s}")
         res["models"], predictors = [], {}
-        jobs = [("default", default_w, p, False, m) for p in precisions for m in ("hybrid", "network")]
-        jobs += [("before", before_w, p, False, "network") for p in precisions]
-        jobs += [("full", full_w, p, False, "network") for p in precisions]
-        jobs += [("default", default_w, "bf16", True, "network")] if args.compile else []
-        for name, weights, precision, compiled, method in jobs:
-            row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method)
+        jobs = [("default", default_w, p, False, m, None) for p in precisions for m in ("hybrid", "network")]
+        jobs += [("default", default_w, p, False, "hybrid", w) for p in precisions
+                 for w in (HYBRID_CLEAN[0], HYBRID_NOISY[0])]
+        jobs += [("before", before_w, p, False, "network", None) for p in precisions]
+        jobs += [("full", full_w, p, False, "network", None) for p in precisions]
+        jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []
+        for name, weights, precision, compiled, method, window in jobs:
+            row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method, window)
             res["models"].append(row)
-            if name == "default" and method == DEFAULT_METHOD and not compiled:
+            if name == "default" and method == DEFAULT_METHOD and window is None and not compiled:
                 predictors[precision] = p
             del p
-            print(f"{name + ('*' if compiled else ''):8s} {method:8s} {row['net_size']:7s} {precision:5s} "
+            print(f"{name + ('*' if compiled else ''):8s} {row['method']:10s} {row['net_size']:7s} {precision:5s} "
                   f"{row['flops'] / 1e9:7.1f} {row['cost_volume_ms']:8.1f} {row['network_ms']:8.1f} "
-                  f"{row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} {row['x_flop_bound']:8.2f}")
+                  f"{row['refine_ms']:9.1f} {row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} {row['x_flop_bound']:8.2f}")
         print(f"  input 320x256, resized to each model's net size; predict ms = Predictor.predict end to end; "
-              f"cost ms = its resize + normalise + cost volume; net ms = the network (+ the hybrid's SGM step); "
+              f"cost ms = its resize + normalise + cost volume; net ms = the network; refine ms = the hybrid's "
+              f"refinement at 320x256 (windowed cost volume + SGM; hybrid+-N: that window forced); "
               f"FLOPs = 2 x conv MACs counted from the layer shapes (not counted: {EXCLUDED})"
               + ("; * = torch.compile" if args.compile else ""))
         if args.models_only:
@@ -379,10 +392,14 @@ def main() -> None:
     best_default = max((r for r in res["models"] if r["model"] == "default" and r["method"] == DEFAULT_METHOD),
                        key=lambda r: r["fps"])
     before = max((r for r in res["models"] if r["model"] == "before"), key=lambda r: r["fps"])
+    # the default's slowest case: its wide window (clean images), in the precision of its best figure
+    slowest = min((r for r in res["models"] if r["model"] == "default" and r["method"].startswith("hybrid")
+                   and r["precision"] == best_default["precision"] and not r["compiled"]), key=lambda r: r["fps"])
     res["targets"] = {
         "cost_volume_le_20ms": res["cost_volume_ms"] <= 20.0,
         "default_ge_25fps": best_default["fps"] >= 25.0,
         "default_not_slower_than_before": best_default["fps"] >= before["fps"],
+        "default_wide_window_not_slower_than_before": slowest["fps"] >= before["fps"],
         "full_low_precision_within_1.5x_bound": full_low["x_flop_bound"] <= 1.5,
         "sequence_within_10pct": all(s["ratio"] >= 0.9 for s in res["sequence"]),
         "sgm_le_100ms": res["sgm_ms"] <= 100.0,
@@ -390,7 +407,8 @@ def main() -> None:
     res["load_avg_end"] = list(os.getloadavg())
     print(f"targets: cost volume {res['cost_volume_ms']:.1f} ms (<= 20), default ({DEFAULT_METHOD}) best "
           f"{best_default['fps']:.1f} FPS ({best_default['precision']}, >= 25; the previous default's network "
-          f"{before['fps']:.1f} FPS in this run: {best_default['fps'] / before['fps']:.2f}x), full {full_low['precision']} {full_low['x_flop_bound']:.2f} x bound "
+          f"{before['fps']:.1f} FPS in this run: {best_default['fps'] / before['fps']:.2f}x; the default's slowest case, "
+          f"{slowest['method']}, {slowest['fps']:.1f} FPS: {slowest['fps'] / before['fps']:.2f}x), full {full_low['precision']} {full_low['x_flop_bound']:.2f} x bound "
           f"(<= 1.5), sequence {min(s['ratio'] for s in res['sequence']):.2f} x predict (>= 0.9)")
     print(f"load avg at start {res['load_avg_start'][0]:.2f}, at end {res['load_avg_end'][0]:.2f}")
     if args.json:

@@ -117,6 +117,122 @@ HOT static int sgm_pass(const float *cost, float *total, int h, int w, int d, in
     return 0;
 }
 
+/* ---------------------------------------------------------------- windowed SGM ------------- */
+/* SGM over per-pixel windows of k consecutive labels, pixel p's from lo[p] (`refine.py`). A state
+ * slot holds the k labels padded to kp (a multiple of 8, so that the label loop is whole vectors)
+ * with kp + 1 slots of +inf on either side, so that a predecessor whose window is shifted by up to
+ * kp labels is read in place: plane lo[p] + j of the predecessor is slot[j + shift]. */
+
+/* One step over kp labels: out[j] = c[j] + min(a[j], a[j-1] + p1, a[j+1] + p1, m + p2) - m with
+ * a = lp + shift (+inf outside the predecessor's window), m = min lp; returns min_j out[j].
+ * lp == NULL: the path enters here, out = c. c and out: kp labels (+inf past k). */
+static inline __attribute__((always_inline)) float window_step(const float *restrict c, const float *restrict lp,
+                                                               int shift, float m, float *restrict out, int kp,
+                                                               float p1, float p2) {
+    float best[8] = {INFINITY, INFINITY, INFINITY, INFINITY, INFINITY, INFINITY, INFINITY, INFINITY};
+    if (lp == NULL) {
+        for (int j = 0; j < kp; j++) out[j] = c[j];
+    } else if (shift > kp || shift < -kp) { /* no plane in common: only the P2 jump reaches p */
+        const float jump = (m + p2) - m;
+        for (int j = 0; j < kp; j++) out[j] = c[j] + jump;
+    } else {
+        const float *a = lp + shift;
+        const float cap = m + p2;
+        for (int j = 0; j < kp; j++) {
+            const float v = min2(a[j], min2(a[j - 1] + p1, a[j + 1] + p1));
+            out[j] = c[j] + (min2(v, cap) - m);
+        }
+    }
+    for (int j = 0; j < kp; j += 8)
+        for (int i = 0; i < 8; i++) best[i] = min2(best[i], out[j + i]);
+    float b = best[0];
+    for (int i = 1; i < 8; i++) b = min2(b, best[i]);
+    return b;
+}
+
+/* `sgm_pass` over window costs (H*W, k) whose pixel p holds planes lo[p]..lo[p]+k-1; the same paths
+ * (mask bits) and scan orders, total (H*W, k). kp: k rounded up to a multiple of 8 (inlined with a
+ * constant kp below, so that each label loop is a fixed number of whole vectors). */
+static inline __attribute__((always_inline)) int window_sgm_core(const float *cost, const int *lo, float *total,
+                                                                 int h, int w, int k, int kp, float p1, float p2,
+                                                                 int backward, unsigned mask, int accumulate) {
+    const int pad = kp + 1, slot = kp + 2 * pad;
+    float *state = malloc(sizeof(float) * (size_t)2 * 4 * w * slot);
+    float *mins = malloc(sizeof(float) * (size_t)2 * 4 * w);
+    float *c = malloc(sizeof(float) * (size_t)2 * kp);
+    if (state == NULL || mins == NULL || c == NULL) {
+        free(state);
+        free(mins);
+        free(c);
+        return -1;
+    }
+    float *sum = c + kp;
+    for (size_t i = 0; i < (size_t)2 * 4 * w * slot; i++) state[i] = INFINITY;
+    for (int j = k; j < kp; j++) c[j] = INFINITY;
+    const int s = backward ? -1 : 1;
+#define SLOT(row, dir, x) (state + ((((size_t)(row) * 4 + (dir)) * w) + (x)) * slot + pad)
+#define MIN(row, dir, x) (mins[(((size_t)(row) * 4 + (dir)) * w) + (x)])
+    for (int i = 0; i < h; i++) {
+        const int y = backward ? h - 1 - i : i;
+        const int cur = i & 1, prv = cur ^ 1;
+        for (int jx = 0; jx < w; jx++) {
+            const int x = backward ? w - 1 - jx : jx;
+            const size_t p = (size_t)y * w + x;
+            float *t = total + p * k;
+            for (int j = 0; j < k; j++) c[j] = cost[p * k + j];
+            for (int j = 0; j < kp; j++) sum[j] = 0.0f;
+            for (int dir = 0; dir < 4; dir++) {
+                if (!(mask & (1u << dir))) continue;
+                int px = x, py = y - s, row = prv, has = i > 0;
+                if (dir == 0) {
+                    px = x - s;
+                    py = y;
+                    row = cur;
+                    has = jx > 0;
+                } else if (dir == 1) {
+                    px = x - s;
+                } else if (dir == 2) {
+                    px = x + s;
+                }
+                has = has && px >= 0 && px < w;
+                float *o = SLOT(cur, dir, x);
+                MIN(cur, dir, x) = has ? window_step(c, SLOT(row, dir, px), lo[p] - lo[(size_t)py * w + px],
+                                                     MIN(row, dir, px), o, kp, p1, p2)
+                                       : window_step(c, NULL, 0, 0.0f, o, kp, p1, p2);
+                for (int j = 0; j < kp; j++) sum[j] += o[j];
+            }
+            if (accumulate)
+                for (int j = 0; j < k; j++) t[j] += sum[j];
+            else
+                for (int j = 0; j < k; j++) t[j] = sum[j];
+        }
+    }
+#undef SLOT
+#undef MIN
+    free(state);
+    free(mins);
+    free(c);
+    return 0;
+}
+
+#define WINDOW_SGM_FIXED(KP)                                                                                     \
+    HOT static int window_sgm_pass_##KP(const float *cost, const int *lo, float *total, int h, int w, int k,      \
+                                        float p1, float p2, int backward, unsigned mask, int accumulate) {        \
+        return window_sgm_core(cost, lo, total, h, w, k, KP, p1, p2, backward, mask, accumulate);               \
+    }
+WINDOW_SGM_FIXED(8)
+WINDOW_SGM_FIXED(16)
+WINDOW_SGM_FIXED(24)
+
+HOT static int window_sgm_pass(const float *cost, const int *lo, float *total, int h, int w, int k, float p1,
+                               float p2, int backward, unsigned mask, int accumulate) {
+    const int kp = (k + 7) / 8 * 8;
+    if (kp == 8) return window_sgm_pass_8(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
+    if (kp == 16) return window_sgm_pass_16(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
+    if (kp == 24) return window_sgm_pass_24(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
+    return window_sgm_core(cost, lo, total, h, w, k, kp, p1, p2, backward, mask, accumulate);
+}
+
 /* Batcher's odd-even merge sort network for n (a power of 2) values: its compare-exchanges
  * (lo, hi) in order, written to pairs (NULL: only counted). n = 64: 543. */
 static int batcher_pairs(int n, int *pairs) {
@@ -350,6 +466,109 @@ HOT static void cost_rows(const float *ref, const float *const *meas, const doub
                 }
             }
         }
+    }
+}
+
+/* `cost_rows` restricted to per-pixel windows: pixel (x, y) of rows y0..y1-1 gets the costs of
+ * planes lo[p]..lo[p]+k-1 (0 <= lo[p], lo[p] + k <= n_planes, checked by the caller) in out (H*W, k).
+ * The planes' homographies are affine in one parameter, H_d = base_m + step[d] delta_m (fronto-parallel
+ * planes: step = inverse depth), so that along a row the position of pixel x on plane d is
+ * (b(x) + step[d] g(x)) / (b_z(x) + step[d] g_z(x)) with b, g affine in x. Window slot j of a row is
+ * done for all its pixels at once (positions, then `sample_row`), as `cost_rows` does a plane.
+ * base, delta: (M, 9) float64; clamps and taps as `positions`. Scratch: (k + 3) w floats. */
+HOT static void window_positions(const double *B, const double *G, const double *step, const int *lo, int j, int y,
+                                 int w, int h, int row_floats, int *restrict offset, float *restrict frac_u,
+                                 float *restrict frac_v) {
+    const double bx = B[1] * y + B[2], by = B[4] * y + B[5], bz = B[7] * y + B[8];
+    const double gx = G[1] * y + G[2], gy = G[4] * y + G[5], gz = G[7] * y + G[8];
+    const double u_max = w + 1.0, v_max = h + 1.0;
+    for (int x = 0; x < w; x++) {
+        const double st = step[lo[x] + j];
+        const double iz = 1.0 / ((B[6] * x + bz) + st * (G[6] * x + gz));
+        double u = ((B[0] * x + bx) + st * (G[0] * x + gx)) * iz + 1.0;
+        double v = ((B[3] * x + by) + st * (G[3] * x + gy)) * iz + 1.0;
+        u = u > 0.0 ? u : 0.0;
+        v = v > 0.0 ? v : 0.0;
+        u = u < u_max ? u : u_max;
+        v = v < v_max ? v : v_max;
+        const int iu = (int)u, iv = (int)v;
+        offset[x] = iv * row_floats + iu * 4;
+        frac_u[x] = (float)(u - iu);
+        frac_v[x] = (float)(v - iv);
+    }
+}
+
+HOT static void window_cost_rows(const float *ref, const float *const *meas, const double *base,
+                                 const double *delta, const double *step, const int *lo, int n_meas, int h, int w,
+                                 int k, int y0, int y1, float *out, float *scratch) {
+    const float scale = 1.0f / (float)n_meas;
+    const int row_floats = (w + 3) * 4;
+    float *acc_kw = scratch, *frac_u = scratch + (size_t)k * w, *frac_v = frac_u + w;
+    int *offset = (int *)(frac_v + w);
+#ifdef HAVE_AVX2_PATH
+    const int avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#endif
+    for (int y = y0; y < y1; y++) {
+        const float *rrow = ref + (size_t)y * w * 4;
+        const int *lo_row = lo + (size_t)y * w;
+        for (int j = 0; j < k; j++) {
+            float *acc = acc_kw + (size_t)j * w;
+            for (int x = 0; x < w; x++) acc[x] = 0.0f;
+            for (int m = 0; m < n_meas; m++) {
+                window_positions(base + (size_t)m * 9, delta + (size_t)m * 9, step, lo_row, j, y, w, h, row_floats,
+                                 offset, frac_u, frac_v);
+#ifdef HAVE_AVX2_PATH
+                if (avx2)
+                    sample_row_avx2(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
+                else
+#endif
+                    sample_row(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
+            }
+        }
+        float *o = out + (size_t)y * w * k;
+        for (int x = 0; x < w; x++)
+            for (int j = 0; j < k; j++) o[(size_t)x * k + j] = acc_kw[(size_t)j * w + x] * scale;
+    }
+}
+
+/* `refine.select_in_window` on rows p0..p1-1 of the windowed total (P, k): the fractional plane
+ * position of each pixel's minimum (parabola-refined as `select_minimum`), or -1 where the prior is
+ * to be kept (minimum on the window's edge, not the plane range's, or a flat window of the total
+ * or of the pixel's own costs, cost (P, k)). */
+HOT static void window_select(const float *total, const float *cost, const int *lo, double *pos, int k, int d,
+                              size_t p0, size_t p1) {
+    for (size_t p = p0; p < p1; p++) {
+        const float *t = total + p * k, *c = cost + p * k;
+        int informed = 0;
+        for (int j = 1; j < k; j++) informed |= c[j] != c[0];
+        if (!informed) {
+            pos[p] = -1.0;
+            continue;
+        }
+        int best = 0;
+        float lowest = t[0], highest = t[0];
+        for (int j = 1; j < k; j++) {
+            if (t[j] < lowest) {
+                lowest = t[j];
+                best = j;
+            }
+            highest = t[j] > highest ? t[j] : highest;
+        }
+        const int l = lo[p];
+        if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) {
+            pos[p] = -1.0;
+            continue;
+        }
+        double offset = 0.0;
+        if (best > 0 && best < k - 1) {
+            const double c_lo = t[best - 1], c_mid = t[best], c_hi = t[best + 1];
+            const double curvature = c_lo - 2.0 * c_mid + c_hi;
+            if (curvature > 0) {
+                offset = (c_lo - c_hi) / (2.0 * curvature);
+                offset = offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
+            }
+        }
+        pos[p] = l + best + offset;
     }
 }
 
@@ -666,6 +885,138 @@ done:
     return result(rc);
 }
 
+/* 0 where every lo[p] is in 0..n_planes - k; else -2 with a ValueError. */
+static int check_windows(const int *lo, size_t n, int k, int n_planes) {
+    for (size_t i = 0; i < n; i++)
+        if (lo[i] < 0 || lo[i] > n_planes - k) {
+            PyErr_Format(PyExc_ValueError, "window of %d planes from plane %d outside 0..%d", k, lo[i], n_planes - 1);
+            return -2;
+        }
+    return 0;
+}
+
+static PyObject *py_window_sgm_pass(PyObject *self, PyObject *args) {
+    Py_buffer cost, lo, total;
+    int h, w, k, backward, accumulate;
+    unsigned int mask;
+    float p1, p2;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*w*iiiffpIp", &cost, &lo, &total, &h, &w, &k, &p1, &p2, &backward, &mask,
+                          &accumulate))
+        return NULL;
+    int rc = 0;
+    if (h < 1 || w < 1 || k < 1) {
+        PyErr_SetString(PyExc_ValueError, "window_sgm_pass: bad sizes");
+        rc = -2;
+    } else if (check_len(&cost, (size_t)h * w * k, 4, "cost") || check_len(&lo, (size_t)h * w, 4, "lo") ||
+               check_len(&total, (size_t)h * w * k, 4, "total")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        rc = window_sgm_pass(cost.buf, lo.buf, total.buf, h, w, k, p1, p2, backward, mask & 15u, accumulate);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&cost);
+    PyBuffer_Release(&lo);
+    PyBuffer_Release(&total);
+    return result(rc);
+}
+
+static PyObject *py_window_cost_rows(PyObject *self, PyObject *args) {
+    Py_buffer ref, base, delta, step, lo, out;
+    PyObject *meas_seq;
+    int n_planes, h, w, k, y0, y1;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*Oy*y*y*y*w*iiiiii", &ref, &meas_seq, &base, &delta, &step, &lo, &out, &n_planes,
+                          &h, &w, &k, &y0, &y1))
+        return NULL;
+    int rc = 0;
+    Py_ssize_t n_meas = 0, got = 0;
+    Py_buffer *bufs = NULL;
+    const float **ptrs = NULL;
+    float *scratch = NULL;
+    PyObject *fast = PySequence_Fast(meas_seq, "meas must be a sequence of buffers");
+    if (fast == NULL) {
+        rc = -2;
+        goto done;
+    }
+    n_meas = PySequence_Fast_GET_SIZE(fast);
+    if (n_meas < 1 || n_planes < 1 || h < 1 || w < 1 || k < 1 || k > n_planes || y0 < 0 || y1 > h || y0 > y1) {
+        PyErr_SetString(PyExc_ValueError, "window_cost_rows: bad sizes");
+        rc = -2;
+        goto done;
+    }
+    if (check_len(&ref, (size_t)h * w * 4, 4, "ref") || check_len(&base, (size_t)n_meas * 9, 8, "base") ||
+        check_len(&delta, (size_t)n_meas * 9, 8, "delta") || check_len(&step, (size_t)n_planes, 8, "step") ||
+        check_len(&lo, (size_t)h * w, 4, "lo") || check_len(&out, (size_t)h * w * k, 4, "out") ||
+        check_windows(lo.buf, (size_t)h * w, k, n_planes)) {
+        rc = -2;
+        goto done;
+    }
+    bufs = calloc((size_t)n_meas, sizeof(Py_buffer));
+    ptrs = calloc((size_t)n_meas, sizeof(float *));
+    scratch = malloc(sizeof(float) * ((size_t)k + 3) * w);
+    if (bufs == NULL || ptrs == NULL || scratch == NULL) {
+        rc = -1;
+        goto done;
+    }
+    for (; got < n_meas; got++) {
+        if (PyObject_GetBuffer(PySequence_Fast_GET_ITEM(fast, got), &bufs[got], PyBUF_C_CONTIGUOUS) < 0) {
+            rc = -2;
+            goto done;
+        }
+        if (check_len(&bufs[got], (size_t)(h + 3) * (w + 3) * 4, 4, "meas")) {
+            got++;
+            rc = -2;
+            goto done;
+        }
+        ptrs[got] = bufs[got].buf;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    window_cost_rows(ref.buf, ptrs, base.buf, delta.buf, step.buf, lo.buf, (int)n_meas, h, w, k, y0, y1, out.buf,
+                     scratch);
+    Py_END_ALLOW_THREADS
+done:
+    for (Py_ssize_t i = 0; i < got; i++) PyBuffer_Release(&bufs[i]);
+    free(bufs);
+    free(ptrs);
+    free(scratch);
+    Py_XDECREF(fast);
+    PyBuffer_Release(&ref);
+    PyBuffer_Release(&base);
+    PyBuffer_Release(&delta);
+    PyBuffer_Release(&step);
+    PyBuffer_Release(&lo);
+    PyBuffer_Release(&out);
+    return result(rc);
+}
+
+static PyObject *py_window_select(PyObject *self, PyObject *args) {
+    Py_buffer total, cost, lo, pos;
+    Py_ssize_t p0, p1;
+    int k, d;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*w*iinn", &total, &cost, &lo, &pos, &k, &d, &p0, &p1)) return NULL;
+    int rc = 0;
+    if (k < 1 || d < k || p0 < 0 || p1 < p0) {
+        PyErr_SetString(PyExc_ValueError, "window_select: bad sizes");
+        rc = -2;
+    } else if (check_len(&total, (size_t)p1 * k, 4, "total") || check_len(&cost, (size_t)p1 * k, 4, "cost") ||
+               check_len(&lo, (size_t)p1, 4, "lo") ||
+               check_len(&pos, (size_t)p1, 8, "pos")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        window_select(total.buf, cost.buf, lo.buf, pos.buf, k, d, (size_t)p0, (size_t)p1);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&total);
+    PyBuffer_Release(&cost);
+    PyBuffer_Release(&lo);
+    PyBuffer_Release(&pos);
+    return result(rc);
+}
+
 static PyObject *py_inverse_to_depth(PyObject *self, PyObject *args) {
     Py_buffer inv, depth;
     Py_ssize_t n;
@@ -788,6 +1139,12 @@ static PyMethodDef methods[] = {
      "select_minimum(a, b, pos, d, e, p0, p1, with_b): argmin of a (+ b) per row with parabola offset"},
     {"cost_rows", py_cost_rows, METH_VARARGS,
      "cost_rows(ref, padded_meas, homs, out, d, h, w, y0, y1, planes_last): plane-sweep cost of rows y0..y1-1"},
+    {"window_sgm_pass", py_window_sgm_pass, METH_VARARGS,
+     "window_sgm_pass(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate): sgm_pass over per-pixel windows"},
+    {"window_cost_rows", py_window_cost_rows, METH_VARARGS,
+     "window_cost_rows(ref, padded_meas, base, delta, step, lo, out, d, h, w, k, y0, y1): costs of per-pixel plane windows"},
+    {"window_select", py_window_select, METH_VARARGS,
+     "window_select(total, cost, lo, pos, k, d, p0, p1): refined minimum per pixel window, -1 to keep the prior"},
     {"inverse_to_depth", py_inverse_to_depth, METH_VARARGS, "inverse_to_depth(inv, depth, n): float32 1/inv, 0 invalid"},
     {"depth_codes", py_depth_codes, METH_VARARGS, "depth_codes(depth, code, n, scale) -> unfit: uint16 depth codes"},
     {"preview_levels", py_preview_levels, METH_VARARGS,

@@ -381,94 +381,28 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
     return _refine_minimum(total, i, d, inv_depths_d, axis=1).reshape(h, w)
 
 
-def windowed_minimum(total_dhw: np.ndarray, inv_depths_d: np.ndarray, prior_inv_hw: np.ndarray,
-                     window: int) -> np.ndarray:
-    """Per pixel, the cheapest plane of `total_dhw` (D, H, W) among the 2 window + 1 planes around the
-    plane nearest `prior_inv_hw` (1/m; the window is shifted, not cut, at the ends of the range),
-    refined by `winner_take_all`'s parabola -> inverse depth (H, W) float32, 1/m.
+def hybrid_statistics(cost_dhw: np.ndarray, threads: int | None = None) -> tuple[float, float]:
+    """(spread, residual) of a cost volume over every other row and column (a quarter of the pixels:
+    the medians barely move, and the per-pixel medians are the costliest step).
 
-    The prior itself is kept where the window says nothing about it: where its cheapest plane is on
-    the window's edge (the true minimum may lie beyond it; the edges of the plane range do not count)
-    or where every cost in the window is equal. A window >= D - 1 spans every plane: the global
-    minimum, as `winner_take_all`.
-    """
-    total_dhw = _check_volume(total_dhw, inv_depths_d)
-    d, h, w = total_dhw.shape
-    prior = _check_prior(prior_inv_hw, h, w, window)
-    total_pd = np.ascontiguousarray(total_dhw.reshape(d, h * w).T)
-    return _windowed_rows(total_pd, d, inv_depths_d, prior.reshape(-1), int(window)).reshape(h, w)
-
-
-def _check_prior(prior_inv_hw: np.ndarray, h: int, w: int, window: int) -> np.ndarray:
-    prior = np.asarray(prior_inv_hw, np.float32)
-    if prior.shape != (h, w):
-        raise ValueError(f"prior shape {prior.shape} differs from the volume's {(h, w)}")
-    if int(window) != window or window < 0:
-        raise ValueError(f"window must be an integer >= 0, got {window}")
-    return prior
-
-
-def _windowed_rows(total_pe: np.ndarray, d: int, inv_depths_d: np.ndarray, prior_p: np.ndarray,
-                   window: int) -> np.ndarray:
-    """`windowed_minimum` on pixel rows: total_pe (P, E >= D) costs of plane k in column k -> (P,) float32.
-    The parabola is `_refine_minimum`'s, taken from the window's own costs: where the window's
-    minimum has no neighbour inside it, it is on the window's edge (the prior is kept) or on the
-    plane range's (not refined)."""
-    inv = np.asarray(inv_depths_d, np.float64)
-    span = min(2 * window, d - 1)
-    if d > 1:
-        order = np.argsort(inv)  # plane 0 = far: ascending inverse depths, but any order is accepted
-        position = np.interp(prior_p.astype(np.float64), inv[order], np.arange(d, dtype=np.float64))
-        nearest = order[np.clip(np.rint(position), 0, d - 1).astype(np.intp)]
-    else:
-        nearest = np.zeros(prior_p.shape, np.intp)
-    lo = np.clip(nearest - span // 2, 0, d - 1 - span)
-    sub_pk = np.take_along_axis(total_pe, lo[:, None] + np.arange(span + 1), 1)
-    k = np.argmin(sub_pk, 1)
-    label = (lo + k).astype(np.float64)
-    if span >= 2:
-        rows = np.arange(len(k))
-        kk = np.clip(k, 1, span - 1)
-        c_lo, c_mid, c_hi = (sub_pk[rows, kk + j].astype(np.float64) for j in (-1, 0, 1))
-        curvature = c_lo - 2.0 * c_mid + c_hi
-        refine = (k > 0) & (k < span) & (curvature > 0)
-        label += np.where(refine, np.clip((c_lo - c_hi) / (2.0 * np.where(refine, curvature, 1.0)), -0.5, 0.5), 0.0)
-    out = _label_to_inv_depth(label, inv_depths_d)
-    on_edge = ((k == 0) & (lo > 0)) | ((k == span) & (lo + span < d - 1))
-    highest = sub_pk[:, 0].copy()  # a loop over the few columns beats numpy's reduction along short rows
-    for j in range(1, span + 1):
-        np.maximum(highest, sub_pk[:, j], out=highest)
-    flat = highest == np.take_along_axis(sub_pk, k[:, None], 1)[:, 0]
-    return np.where(on_edge | flat, prior_p, out).astype(np.float32)
+    spread: the median over pixels of (median - min over planes), in cost units (its mean where the
+    median is 0): the hybrid's penalty scale, `cost_spread` on fewer pixels. residual: the median
+    over pixels of min / median over planes, in [0, 1] (1 where a pixel's median is 0): how much of
+    a pixel's typical mismatch its best plane keeps; near 0 where the images match exactly (no
+    sensor noise, blur or exposure change), larger the noisier the photometry."""
+    d = cost_dhw.shape[0]
+    # pixel rows of plane costs (a plain gather from the network's planes-last memory), sorted
+    sorted_pd = np.sort(np.ascontiguousarray(cost_dhw[:, ::2, ::2].transpose(1, 2, 0), dtype=np.float32)
+                        .reshape(-1, d), axis=1)
+    lowest = sorted_pd[:, 0]
+    median = 0.5 * (sorted_pd[:, (d - 1) // 2] + sorted_pd[:, d // 2])
+    spreads = median - lowest
+    spread = float(np.median(spreads))
+    ratio = np.divide(lowest, median, out=np.ones_like(median), where=median > 0)
+    return (spread if spread > 0.0 else float(spreads.mean())), float(np.median(ratio))
 
 
 def hybrid_spread(cost_dhw: np.ndarray, threads: int | None = None) -> float:
-    """The hybrid's cost scale: `cost_spread` over every other row and column (a quarter of the
-    pixels: the median barely moves, and the per-pixel medians are the costliest step), its mean
-    where the median is 0."""
-    spreads = _pixel_spreads(np.ascontiguousarray(cost_dhw[:, ::2, ::2], dtype=np.float32), threads)
-    spread = float(np.median(spreads))
-    return spread if spread > 0.0 else float(spreads.mean())
-
-
-def hybrid_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, prior_inv_hw: np.ndarray,
-                         window: int = 3, p1_factor: float = 2.0, p2_factor: float = 32.0, paths: int = 8,
-                         threads: int | None = None) -> np.ndarray:
-    """The network as a prior for the cost volume's own precision -> inverse depth (H, W) float32, 1/m.
-
-    SGM over the volume (`sgm_aggregate`, P1 = p1_factor s, P2 = p2_factor s, s = `hybrid_spread`),
-    its minimum searched only within +-`window` planes of the prior (`windowed_minimum`), the prior
-    kept where that says nothing. Equals SGM with the same penalties where the window spans every
-    plane, and the prior where the volume carries no information. A (D, H, W) view of (H, W, D)
-    memory (`Predictor.cost_volume`'s layout for the network) is read without a transposing copy.
-    """
-    cost_dhw = _check_volume(cost_dhw, inv_depths_d, contiguous=False)
-    d, h, w = cost_dhw.shape
-    _check_penalties(p1_factor, p2_factor)
-    _check_threads(threads)
-    prior = _check_prior(prior_inv_hw, h, w, window)
-    directions = _directions(paths, None)
-    rows_pe = _pixel_rows(cost_dhw).numpy()  # from planes-last memory a plain copy, not a transposing one
-    spread = hybrid_spread(cost_dhw, threads)
-    total_pe = _aggregate_rows(rows_pe, h, w, p1_factor * spread, p2_factor * spread, directions, threads)
-    return _windowed_rows(total_pe, d, inv_depths_d, prior.reshape(-1), int(window)).reshape(h, w)
+    """The spread of `hybrid_statistics`: `cost_spread` over a quarter of the pixels, its mean where
+    the median is 0."""
+    return hybrid_statistics(cost_dhw, threads)[0]

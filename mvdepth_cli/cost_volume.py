@@ -164,12 +164,11 @@ def faster_path(runs: dict[str, Callable[[], None]], repeats: int = 3, margin: f
     return fastest if best[fastest] < best[first] * (1.0 - margin) else first
 
 
-def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
-                 homs_list_d33: Sequence[np.ndarray], cost: np.ndarray, planes_last: bool, workers: int) -> None:
-    """Fill cost ((D, H, W), or (H, W, D) where planes_last) by the compiled kernel, rows split over workers.
-
-    It takes 4-channel pixels (one SSE load per tap pair) and measurement images with a border of
-    zeros (taps outside read 0 without a branch): 1 pixel before, 2 after."""
+def _kernel_inputs(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
+                   homs_list_d33: Sequence[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """The compiled kernels' inputs: 4-channel pixels (one SSE load per tap pair), measurement images
+    with a border of zeros (taps outside read 0 without a branch: 1 pixel before, 2 after), and the
+    homographies as one float64 (M, D, 3, 3) array."""
     h, w = ref_hw3.shape[:2]
     ref4 = np.zeros((h, w, 4), np.float32)
     ref4[..., :3] = ref_hw3
@@ -178,10 +177,68 @@ def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequen
         meas4 = np.zeros((h + 3, w + 3, 4), np.float32)
         meas4[1:h + 1, 1:w + 1, :3] = meas_hw3
         padded.append(meas4)
-    homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33]))
+    homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33])) if homs_list_d33 else None
+    return ref4, padded, homs
+
+
+def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
+                 homs_list_d33: Sequence[np.ndarray], cost: np.ndarray, planes_last: bool, workers: int) -> None:
+    """Fill cost ((D, H, W), or (H, W, D) where planes_last) by the compiled kernel, rows split over workers."""
+    h, w = ref_hw3.shape[:2]
+    ref4, padded, homs = _kernel_inputs(ref_hw3, meas_list_hw3, homs_list_d33)
     n_planes = homs.shape[1]
     native.run_parallel([partial(kernels.cost_rows, ref4, padded, homs, cost, n_planes, h, w, y0, y1, planes_last)
                          for y0, y1 in native.spans(h, workers)])
+
+
+def affine_homographies(homs_list_d33: Sequence[np.ndarray],
+                        rtol: float = 1e-9) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """H_d = base_m + step_d delta_m for every frame m and plane d, as fronto-parallel planes' homographies
+    are (step = the planes' inverse depths, up to an affine map) -> (base (M, 9), delta (M, 9), step (D,))
+    float64, or None where the homographies are not of that form (to rtol of their largest entry)."""
+    homs = np.stack([np.asarray(H, np.float64).reshape(-1, 9) for H in homs_list_d33])  # (M, D, 9)
+    base, delta = homs[:, 0], homs[:, -1] - homs[:, 0]
+    norms = (delta ** 2).sum(1)
+    widest = int(np.argmax(norms))
+    if norms[widest] == 0.0:
+        step = np.zeros(homs.shape[1])
+    else:
+        step = (homs[widest] - base[widest]) @ delta[widest] / norms[widest]
+    fit = base[:, None] + step[None, :, None] * delta[:, None]
+    if np.abs(fit - homs).max() > rtol * max(np.abs(homs).max(), 1e-300):
+        return None
+    return np.ascontiguousarray(base), np.ascontiguousarray(delta), np.ascontiguousarray(step)
+
+
+def cost_volume_window(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
+                       homs_list_d33: Sequence[np.ndarray], lo_hw: np.ndarray, k: int,
+                       threads: int | None = None) -> np.ndarray:
+    """The cost volume restricted to per-pixel windows of planes -> (H, W, k) float32: pixel (y, x)
+    gets planes lo_hw[y, x] .. lo_hw[y, x] + k - 1 of `cost_volume_fast`'s volume (the same numbers
+    to float32 rounding), at ~k / D of its cost where the compiled kernel was built and the planes'
+    homographies are `affine_homographies` (else the whole volume is made and the windows taken from
+    it). Inputs as `cost_volume_fast`; lo_hw int (H, W)."""
+    if len(meas_list_hw3) == 0 or len(meas_list_hw3) != len(homs_list_d33):
+        raise ValueError("need one (D, 3, 3) homography stack per measurement image, and at least one image")
+    h, w = ref_hw3.shape[:2]
+    n_planes = len(homs_list_d33[0])
+    lo = np.ascontiguousarray(lo_hw, dtype=np.int32)
+    if lo.shape != (h, w) or not 1 <= k <= n_planes or lo.min() < 0 or lo.max() + k > n_planes:
+        raise ValueError(f"windows of {k} planes from first planes of shape {lo.shape} (range {lo.min()}.."
+                         f"{lo.max()}) do not fit {n_planes} planes of a {h}x{w} image")
+    kernels = native.kernels()
+    affine = affine_homographies(homs_list_d33) if kernels is not None else None
+    if affine is None or not hasattr(kernels, "window_cost_rows") or (h + 3) * (w + 3) * 4 >= 2**31:
+        full_dhw = cost_volume_fast(ref_hw3, meas_list_hw3, homs_list_d33, threads=threads)
+        planes = lo[None].astype(np.intp) + np.arange(k)[:, None, None]
+        return np.ascontiguousarray(np.take_along_axis(full_dhw, planes, 0).transpose(1, 2, 0))
+    ref4, padded, _ = _kernel_inputs(np.ascontiguousarray(ref_hw3, dtype=np.float32),
+                                     [np.ascontiguousarray(m, dtype=np.float32) for m in meas_list_hw3], [])
+    out = np.empty((h, w, k), np.float32)
+    workers = max(1, cv2.getNumThreads() if threads is None else int(threads))
+    native.run_parallel([partial(kernels.window_cost_rows, ref4, padded, *affine, lo, out, n_planes, h, w, k, y0, y1)
+                         for y0, y1 in native.spans(h, workers)])
+    return out
 
 
 def _cost_opencv(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_list_d33: Sequence[np.ndarray],

@@ -25,9 +25,14 @@ METHODS = ("network", "hybrid", "planesweep", "sgm")
 NETWORK_METHODS = ("network", "hybrid")  # the methods that run the network (and need weights)
 DEFAULT_METHOD = "hybrid"  # the most accurate on generated scenes, ordinary and clean (MODEL_CARD.md)
 # the hybrid's window (planes either side of the network's estimate) and SGM penalty P2 (x the cost
-# spread), chosen on generated scenes only (MODEL_CARD.md)
-HYBRID_WINDOW = 3
-HYBRID_P2 = 32.0
+# spread): a wide one where the images match exactly (the residual of the network's cost volume,
+# `classical.hybrid_statistics`, below HYBRID_CLEAN_BELOW), none elsewhere (window 0: the network's
+# estimate as it is); chosen on generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py)
+HYBRID_CLEAN = (7, 8.0)
+HYBRID_NOISY = (0, 16.0)
+HYBRID_CLEAN_BELOW = 0.35
+HYBRID_BAND = 0.5  # the network's value kept where the refined one is more than 50 % (of inverse depth) off it
+HYBRID_SIZE = (320, 256)  # (W, H) at which the hybrid refines: SGM's and the accuracy protocol's resolution
 MIN_BASELINE_M = 1e-4
 _FUSABLE = {nn.ReLU: "relu", nn.Sigmoid: "sigmoid"}
 
@@ -137,9 +142,12 @@ class Predictor:
     """Inverse depth of a reference image from measurement images with known poses and intrinsics.
 
     weights: a checkpoint path (the project's safetensors or the authors' .pth.tar), None = the
-    default model shipped with the package. method: "hybrid" (the default: the network's estimate
-    refined by semi-global matching over the same cost volume within +-`hybrid_window` planes of
-    it, P2 = `hybrid_p2` x the cost spread; `classical.hybrid_inverse_depth`), "network"
+    default model shipped with the package. method: "hybrid" (the default: the network's estimate,
+    upsampled to `hybrid_size`, refined there by semi-global matching over the cost volume of the
+    +-window planes around it, P1 = `sgm_p1` s, P2 = p2 s with s the spread of the network's cost
+    volume; `refine.hybrid_refine`. `hybrid_window` / `hybrid_p2` None: chosen per image by
+    `hybrid_choice`, else fixed; the network's value kept where the refined one is more than
+    `hybrid_band` x it away, None = no band), "network"
     (MVDepthNet alone), "planesweep" (winner-take-all after box aggregation) or "sgm" (semi-global
     matching over the planes); the classical methods need no weights. precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device
     computes it natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one
@@ -155,7 +163,8 @@ class Predictor:
                  method: str = DEFAULT_METHOD, net_size: tuple[int, int] | None = None,
                  sgm_p1: float = 2.0, sgm_p2: float = 64.0, box: int = 5, threads: int | None = None,
                  fuse: bool = True, compile: bool = False, trace: bool = True,
-                 hybrid_window: int = HYBRID_WINDOW, hybrid_p2: float = HYBRID_P2) -> None:
+                 hybrid_window: int | None = None, hybrid_p2: float | None = None,
+                 hybrid_size: tuple[int, int] = HYBRID_SIZE, hybrid_band: float | None = HYBRID_BAND) -> None:
         if method not in METHODS:
             raise MvdepthError(f"unknown method '{method}' (use one of {', '.join(METHODS)})")
         if precision not in PRECISIONS:
@@ -163,8 +172,19 @@ class Predictor:
         self.device = resolve_device(device)
         precision, self.precision_reason = resolve_precision(precision, self.device)
         self.method, self.precision = method, precision
-        self.sgm_p1, self.sgm_p2, self.box, self.hybrid_window = sgm_p1, sgm_p2, box, int(hybrid_window)
-        self.hybrid_p2 = float(hybrid_p2)
+        self.sgm_p1, self.sgm_p2, self.box = sgm_p1, sgm_p2, box
+        if hybrid_window is not None and (int(hybrid_window) != hybrid_window or hybrid_window < 0):
+            raise MvdepthError(f"hybrid window must be an integer >= 0, got {hybrid_window}")
+        if hybrid_p2 is not None and not (np.isfinite(hybrid_p2) and hybrid_p2 >= 0):
+            raise MvdepthError(f"hybrid P2 must be finite and >= 0, got {hybrid_p2}")
+        self.hybrid_window = None if hybrid_window is None else int(hybrid_window)
+        self.hybrid_p2 = None if hybrid_p2 is None else float(hybrid_p2)
+        if hybrid_band is not None and not (np.isfinite(hybrid_band) and hybrid_band >= 0):
+            raise MvdepthError(f"hybrid band must be finite and >= 0, got {hybrid_band}")
+        self.hybrid_band = None if hybrid_band is None else float(hybrid_band)
+        self.hybrid_size = (int(hybrid_size[0]), int(hybrid_size[1]))
+        if min(self.hybrid_size) < 1:
+            raise MvdepthError(f"hybrid size must be positive, got {hybrid_size}")
         if threads is not None:
             if int(threads) < 1:
                 raise MvdepthError(f"threads must be at least 1, got {threads}")
@@ -209,6 +229,23 @@ class Predictor:
         For the network, cost_dhw is a (D, H, W) view of (H, W, D) memory (the network's
         channels_last input, so that `infer` copies nothing); C-contiguous for the classical methods.
         threads: this call's cost-volume threads (None = the predictor's)."""
+        Ks, poses = self._inputs(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws)
+        if max(baseline_m(poses[0], T) for T in poses[1:]) < MIN_BASELINE_M:
+            warnings.warn("the measurement cameras sit where the reference camera is (no baseline): depth is "
+                          "unobservable and the result is a guess", MvdepthWarning, stacklevel=3)
+        w, h = self.net_width, self.net_height
+        imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, self.settings.sampling)
+        if self.device.type == "cuda":
+            to_t = lambda a: torch.from_numpy(a).to(self.device).permute(2, 0, 1)  # noqa: E731
+            cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],
+                                     torch.from_numpy(np.stack(homs)).to(self.device)[None])[0]
+            return imgs[0], cost
+        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=threads or self.threads,
+                                         planes_last=self.method in NETWORK_METHODS)
+
+    def _inputs(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
+                ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Checked intrinsics (one per image, reference first) and poses (reference first), float64."""
         Ks = [np.asarray(k, np.float64) for k in K] if isinstance(K, (list, tuple)) else \
             [np.asarray(K, np.float64)] * (1 + len(meas_rgbs))
         if len(meas_rgbs) == 0:
@@ -219,33 +256,71 @@ class Predictor:
             raise MvdepthError(f"got {len(meas_c2ws)} measurement poses for {len(meas_rgbs)} measurement images")
         poses = [np.asarray(ref_c2w, np.float64), *[np.asarray(T, np.float64) for T in meas_c2ws]]
         _check_inputs(ref_rgb, meas_rgbs, Ks, poses)
-        if max(baseline_m(poses[0], T) for T in poses[1:]) < MIN_BASELINE_M:
-            warnings.warn("the measurement cameras sit where the reference camera is (no baseline): depth is "
-                          "unobservable and the result is a guess", MvdepthWarning, stacklevel=3)
-        w, h = self.net_width, self.net_height
+        return Ks, poses
+
+    def views(self, rgbs: Sequence[np.ndarray], Ks: Sequence[np.ndarray], poses: Sequence[np.ndarray], w: int, h: int,
+               sampling: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Images resized to w x h and normalised as the settings say, and the (D, 3, 3) plane
+        homographies (reference pixel -> measurement pixel at that size) of each measurement image."""
         bgr = self.settings.color_order == "bgr"
         imgs, Ks_net = [], []
-        for img, K_i in zip([ref_rgb, *meas_rgbs], Ks):
+        for img, K_i in zip(rgbs, Ks):
             ih, iw = img.shape[:2]
             small = img if (iw, ih) == (w, h) else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
             imgs.append(normalize_image(small, bgr=bgr, mean=self.settings.mean, std=self.settings.std))
             Ks_net.append(scale_intrinsics(K_i, w / iw, h / ih))
         homs = [plane_homographies(Ks_net[0], K_m, relative_pose(poses[0], T_m), self.inv_depths)
                 for K_m, T_m in zip(Ks_net[1:], poses[1:])]
-        if self.settings.sampling == "authors":
+        if sampling == "authors":
             homs = [authors_sampling(H, w, h) for H in homs]
-        if self.device.type == "cuda":
-            to_t = lambda a: torch.from_numpy(a).to(self.device).permute(2, 0, 1)  # noqa: E731
-            cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],
-                                     torch.from_numpy(np.stack(homs)).to(self.device)[None])[0]
-            return imgs[0], cost
-        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=threads or self.threads,
-                                         planes_last=self.method in NETWORK_METHODS)
+        return imgs, homs
+
+    def refine(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
+               ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray], prior_inv_hw: np.ndarray,
+               cost_dhw: np.ndarray | torch.Tensor, threads: int | None = None) -> np.ndarray:
+        """The hybrid's second stage -> inverse depth (1/m) at `hybrid_size`: the prior (the network's
+        estimate, any size, resized bilinearly) refined by `refine.hybrid_refine` at that size, its
+        penalties scaled by the spread of `cost_dhw` (the network's volume). Inputs as `predict`."""
+        from . import classical, refine  # noqa: PLC0415
+
+        Ks, poses = self._inputs(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws)
+        w, h = self.hybrid_size
+        threads = threads or self.threads
+        cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
+        spread, residual = classical.hybrid_statistics(cost, threads)
+        window, p2 = self.hybrid_choice(residual)
+        prior = np.asarray(prior_inv_hw, np.float32)
+        if prior.shape != (h, w):
+            prior = cv2.resize(prior, (w, h), interpolation=cv2.INTER_LINEAR)
+        if window == 0:  # no window: the prior as it is
+            return prior
+        imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, "pixel")
+        return refine.hybrid_refine(imgs[0], imgs[1:], homs, self.inv_depths, prior, spread, window,
+                                    self.sgm_p1, p2, band=self.hybrid_band, threads=threads)
+
+    def hybrid_choice(self, residual: float) -> tuple[int, float]:
+        """(window in planes, P2 factor) of the hybrid for an image whose network cost volume has this
+        residual (`classical.hybrid_statistics`): `HYBRID_CLEAN` below `HYBRID_CLEAN_BELOW`, else
+        `HYBRID_NOISY` (window 0: no refinement); `hybrid_window` / `hybrid_p2`, where given, instead."""
+        window, p2 = HYBRID_CLEAN if residual < HYBRID_CLEAN_BELOW else HYBRID_NOISY
+        return (window if self.hybrid_window is None else self.hybrid_window,
+                p2 if self.hybrid_p2 is None else self.hybrid_p2)
+
+    def hybrid_info(self) -> dict:
+        """The hybrid's settings as `summary.json` records them."""
+        rule = {"clean": {"window": HYBRID_CLEAN[0], "p2": HYBRID_CLEAN[1]},
+                "noisy": {"window": HYBRID_NOISY[0], "p2": HYBRID_NOISY[1]},
+                "clean_below_residual": HYBRID_CLEAN_BELOW}
+        rule["band"] = self.hybrid_band
+        return {"hybrid_window": "auto" if self.hybrid_window is None else self.hybrid_window,
+                "hybrid_p2": "auto" if self.hybrid_p2 is None else self.hybrid_p2,
+                "hybrid_rule": rule, "hybrid_size_px": list(self.hybrid_size), "sgm_p1": self.sgm_p1}
 
     @torch.inference_mode()
     def infer(self, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,
               threads: int | None = None) -> np.ndarray:
-        """Network-resolution inverse depth (1/m) from a normalised reference and its cost volume.
+        """Network-resolution inverse depth (1/m) from a normalised reference and its cost volume; for the
+        hybrid, the network's estimate, which `refine` takes on (`estimate` runs both).
         threads: this call's copy / SGM threads (None = the predictor's; torch's own are process-wide)."""
         threads = threads or self.threads
         if self.method in NETWORK_METHODS:
@@ -262,15 +337,10 @@ class Predictor:
                 cost = cost_dhw[None]
             # .to keeps the channels_last strides; asking for them in .to is ~3x slower on CPU
             ref, cost = (t.to(self.device, self.dtype).contiguous(memory_format=cl) for t in (ref, cost))
-            inv = self._net(ref, cost)[0][0, 0].float().cpu().numpy()
-            if self.method == "network":
-                return inv
+            return self._net(ref, cost)[0][0, 0].float().cpu().numpy()
         from . import classical  # noqa: PLC0415
 
         cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
-        if self.method == "hybrid":
-            return classical.hybrid_inverse_depth(cost, self.inv_depths, inv, self.hybrid_window, self.sgm_p1,
-                                                  self.hybrid_p2, threads=threads)
         if self.method == "sgm":
             return classical.sgm_inverse_depth(cost, self.inv_depths, self.sgm_p1, self.sgm_p2,
                                                threads=threads).astype(np.float32)
@@ -294,15 +364,29 @@ class Predictor:
         threads may call it at once (what `run_sequence`'s frame-parallel workers do). threads: this
         call's cost-volume / SGM threads (None = the predictor's)."""
         t0 = time.perf_counter()
+        inv, timings = self.estimate(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads)
+        h, w = ref_rgb.shape[:2]
+        if inv.shape != (h, w):
+            inv = cv2.resize(inv, (w, h), interpolation=cv2.INTER_LINEAR)
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        return inv.astype(np.float32, copy=False), timings
+
+    def estimate(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
+                 ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray],
+                 threads: int | None = None) -> tuple[np.ndarray, dict[str, float]]:
+        """`predict_timed` at the method's own resolution (the network's, or `hybrid_size` for the
+        hybrid), not resized to the reference image -> (inverse depth (1/m), timings in ms:
+        cost_volume_ms, network_ms (the network or the classical method), refine_ms (the hybrid's
+        refinement, else 0), total_ms). Thread-safe as `predict_timed`."""
+        t0 = time.perf_counter()
         ref_norm, cost = self.cost_volume(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads)
         if self.device.type == "cuda":  # kernels run asynchronously: wait, or the split below is wrong
             torch.cuda.synchronize(self.device)
         t1 = time.perf_counter()
         inv = self.infer(ref_norm, cost, threads)
         t2 = time.perf_counter()
-        h, w = ref_rgb.shape[:2]
-        if inv.shape != (h, w):
-            inv = cv2.resize(inv, (w, h), interpolation=cv2.INTER_LINEAR)
-        timings = {"cost_volume_ms": (t1 - t0) * 1e3, "network_ms": (t2 - t1) * 1e3,
-                   "total_ms": (time.perf_counter() - t0) * 1e3}
-        return inv.astype(np.float32, copy=False), timings
+        if self.method == "hybrid":
+            inv = self.refine(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, inv, cost, threads)
+        t3 = time.perf_counter()
+        return inv, {"cost_volume_ms": (t1 - t0) * 1e3, "network_ms": (t2 - t1) * 1e3, "refine_ms": (t3 - t2) * 1e3,
+                     "total_ms": (t3 - t0) * 1e3}

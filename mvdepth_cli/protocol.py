@@ -45,11 +45,10 @@ class ProtocolResult:
 
 def net_resolution_inverse_depth(predictor: Predictor, seq: Sequence, ref: int, meas: list[int],
                                  images: Callable[[int], np.ndarray]) -> np.ndarray:
-    """Inverse depth (1/m) at the network resolution (320x256) for one reference frame."""
+    """Inverse depth (1/m) at the method's own resolution (`Predictor.estimate`) for one reference frame."""
     f = seq.frames
-    ref_norm, cost = predictor.cost_volume(images(ref), [images(m) for m in meas], [f[i].K for i in [ref, *meas]],
-                                           f[ref].world_T_cam, [f[m].world_T_cam for m in meas])
-    return predictor.infer(ref_norm, cost)
+    return predictor.estimate(images(ref), [images(m) for m in meas], [f[i].K for i in [ref, *meas]],
+                              f[ref].world_T_cam, [f[m].world_T_cam for m in meas])[0]
 
 
 def score_frame(inv_depth: np.ndarray, gt_depth: np.ndarray, eval_size: tuple[int, int] = (320, 256),
@@ -72,15 +71,14 @@ def score_frame(inv_depth: np.ndarray, gt_depth: np.ndarray, eval_size: tuple[in
 def evaluate_views(predictor: Predictor, views: Sequence_[View], progress: bool = True, desc: str = "views",
                    eval_size: tuple[int, int] = (320, 256)) -> ProtocolResult:
     """The protocol's metrics over independent views (stereo pairs, generated scenes): each view's
-    inverse depth at the predictor's resolution (`Predictor.cost_volume` + `infer`), scored by
+    inverse depth at the predictor's resolution (`Predictor.estimate`), scored by
     `score_frame`, averaged over views."""
     import time
 
     rows, t_total = [], 0.0
     for v in tqdm(views, desc=desc, disable=not progress, unit="view"):
         t0 = time.perf_counter()
-        ref_norm, cost = predictor.cost_volume(v.ref_rgb, v.meas_rgbs, v.Ks, v.world_T_ref, v.world_T_meas)
-        inv = predictor.infer(ref_norm, cost)
+        inv = predictor.estimate(v.ref_rgb, v.meas_rgbs, v.Ks, v.world_T_ref, v.world_T_meas)[0]
         t_total += time.perf_counter() - t0
         rows.append({"frame": v.name, **score_frame(inv, v.depth_m, eval_size)})
     return ProtocolResult(mean_metrics(rows), rows, t_total / max(len(rows), 1))

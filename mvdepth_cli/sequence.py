@@ -166,7 +166,7 @@ def _model_info(predictor: Predictor, weights: str | Path | None, own_predictor:
                     precision=predictor.precision,
                     precision_reason=predictor.precision_reason)
         if predictor.method == "hybrid":
-            info.update(hybrid_window=predictor.hybrid_window, sgm_p1=predictor.sgm_p1, sgm_p2=predictor.hybrid_p2)
+            info.update(predictor.hybrid_info())
     elif predictor.method == "sgm":
         info.update(sgm_p1=predictor.sgm_p1, sgm_p2=predictor.sgm_p2)
     else:

@@ -438,5 +438,6 @@ def test_bad_folders_give_one_line_errors(hand_folder: Path, tmp_path: Path, wei
 def test_summary_names_the_default_method_and_the_precision_chosen(reference) -> None:
     out, _ = reference
     model = json.loads((out / "summary.json").read_text())["model"]
-    assert model["method"] == "hybrid" and model["hybrid_window"] == 3
+    assert model["method"] == "hybrid" and model["hybrid_window"] == "auto"
+    assert model["hybrid_rule"]["clean"]["window"] > model["hybrid_rule"]["noisy"]["window"]
     assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")

@@ -1,0 +1,141 @@
+#!/usr/bin/env python
+"""How the hybrid's windows were chosen: candidates on generated scenes of their own seeds.
+
+Runs the shipped network once per scene (320x256, two measurement frames, scenes from seed
+30,000,000 on: no training run, test or other benchmark uses them) in four kinds: ordinary (sensor
+noise, blur, vignetting, exposure change, as in training) and clean renderings, each also with the
+measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
+and 5 mm of translation per axis, one sigma; the images rendered from the true poses), then the
+refinement (`refine.hybrid_refine`) with every candidate (window, P2), and per
+image the rule "candidate A where the residual of the network's cost volume
+(`classical.hybrid_statistics`) is below t, else candidate B". A candidate: window (planes either
+side of the network's estimate), P2 (x the cost spread) and band (the network's value kept where
+the refined one is more than band x it away; - = none). The rule of choice, fixed before:
+no worse than the network alone on any of L1-rel, L1-inv and C.P. on any kind, then the highest
+mean C.P. of the kinds. Prints the table (best first) and writes JSON.
+
+    python benchmarks/hybrid_selection.py [--scenes 60] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mvdepth_cli import classical, refine
+from mvdepth_cli.metrics import depth_metrics
+from mvdepth_cli.predictor import Predictor
+from mvdepth_cli.synthetic import SceneGenerator
+
+FIRST_SEED = 30_000_000
+CANDIDATES = [(0, 16.0, None), (2, 16.0, None), (3, 16.0, None), (5, 8.0, None), (7, 8.0, None), (2, 16.0, 0.3),
+              (3, 16.0, 0.3), (5, 8.0, 0.3), (7, 8.0, 0.2), (7, 8.0, 0.3), (7, 8.0, 0.5)]
+THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35)
+KINDS = ("ordinary", "clean", "ordinary+pose", "clean+pose")
+POSE_NOISE = (0.2, 0.005)  # degrees of rotation, metres of translation per axis (one sigma)
+
+
+def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The pose with a small random error: rotation about a random axis, Gaussian per-axis translation."""
+    rvec = np.deg2rad(rng.normal(0.0, POSE_NOISE[0], 3))
+    delta = np.eye(4)
+    delta[:3, :3] = cv2.Rodrigues(rvec)[0]
+    delta[:3, 3] = rng.normal(0.0, POSE_NOISE[1], 3)
+    return world_T_cam @ delta
+
+
+def candidate_name(window: int, p2: float, band: float | None) -> str:
+    return f"w{window}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}"
+KEYS = ("l1_rel", "l1_inv", "cp")
+
+
+def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor) -> list[dict]:
+    """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
+    gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"))
+    rows = []
+    for i in tqdm(range(n), desc=kind, unit="scene"):
+        s = gen.sample(FIRST_SEED + i)
+        meas_T = list(s.world_T_meas)
+        if kind.endswith("+pose"):
+            rng = np.random.default_rng(FIRST_SEED + i)
+            meas_T = [perturb_pose(T, rng) for T in meas_T]
+        args = (s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, meas_T)
+        ref_norm, cost = net.cost_volume(*args)
+        prior = cv2.resize(net.infer(ref_norm, cost), (320, 256), interpolation=cv2.INTER_LINEAR)
+        spread, residual = classical.hybrid_statistics(np.ascontiguousarray(cost))
+        imgs, homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * 3, [s.world_T_ref, *meas_T], 320, 256, "pixel")
+
+        def metrics(inv: np.ndarray) -> list[float]:
+            m = depth_metrics(1.0 / inv, s.depth_m)
+            return [float(m[k]) for k in KEYS]
+
+        row = {"kind": kind, "residual": residual, "network": metrics(prior),
+               "sgm": metrics(sgm.predict(*args))}
+        for window, p2, band in CANDIDATES:
+            out = refine.hybrid_refine(imgs[0], imgs[1:], homs, sgm.inv_depths, prior, spread, window, 2.0, p2,
+                                       band=band)
+            row[candidate_name(window, p2, band)] = metrics(out)
+        rows.append(row)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", type=int, default=60)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    net = Predictor(method="network", threads=args.threads)
+    sgm = Predictor(method="sgm", threads=args.threads)
+    rows = [r for kind in KINDS for r in scene_rows(kind, args.scenes, net, sgm)]
+    fixed = [candidate_name(*c) for c in CANDIDATES]
+    table: dict[str, dict[str, list[float]]] = {}
+    for name in ["network", "sgm", *fixed]:
+        table[name] = {kind: np.mean([r[name] for r in rows if r["kind"] == kind], 0).tolist()
+                       for kind in KINDS}
+    for wide, narrow, t in itertools.product(fixed, fixed, THRESHOLDS):
+        if int(wide[1:].split("/")[0]) <= int(narrow[1:].split("/")[0]):  # the wide window for clean images
+            continue
+        name = f"{wide} if residual < {t:g} else {narrow}"
+        table[name] = {kind: np.mean([r[wide] if r["residual"] < t else r[narrow] for r in rows if r["kind"] == kind],
+                                     0).tolist() for kind in KINDS}
+    net_row = table["network"]
+
+    def allowed(entry: dict[str, list[float]]) -> bool:
+        return all(entry[k][0] <= net_row[k][0] and entry[k][1] <= net_row[k][1] and entry[k][2] >= net_row[k][2]
+                   for k in KINDS)
+
+    def mean_cp(entry: dict[str, list[float]]) -> float:
+        return float(np.mean([entry[k][2] for k in KINDS]))
+
+    ranked = sorted(table.items(), key=lambda kv: -mean_cp(kv[1]))
+    print(f"{'candidate':62s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in KINDS) + "   mean C.P.")
+    shown = 0
+    for name, e in ranked:
+        if name in ("network", "sgm") or name in fixed or (allowed(e) and shown < 15):
+            shown += name not in ("network", "sgm") and name not in fixed
+            print(f"{name:62s} {'ok' if allowed(e) else '--':4s}  "
+                  + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in KINDS) + f"   {mean_cp(e):6.2f}")
+    best = next(name for name, e in ranked if allowed(e) and name != "network")
+    residuals = {kind: np.percentile([r["residual"] for r in rows if r["kind"] == kind], [5, 50, 95]).tolist()
+                 for kind in KINDS}
+    print(f"chosen by the rule: {best}")
+    print("residual 5/50/95th percentiles: " + ", ".join(f"{k} {np.round(residuals[k], 3).tolist()}" for k in KINDS))
+    print(f"{len(rows)} scenes in {time.perf_counter() - t0:.0f} s")
+    if args.json:
+        args.json.write_text(json.dumps({"first_seed": FIRST_SEED, "scenes_per_kind": args.scenes, "chosen": best,
+                                         "residual_percentiles": residuals, "table": table}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

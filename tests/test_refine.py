@@ -1,0 +1,161 @@
+"""The refinement at the output resolution (`refine`): window costs equal the full volume's, window SGM
+equals full SGM where the windows span every plane and a per-pixel loop elsewhere, the selection's
+edge rule, and `hybrid_refine`'s limits (SGM, the prior).
+
+Every test of a compiled kernel runs on both backends (conftest's `backend` fixture)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import plane_scene
+from mvdepth_cli import classical, cost_volume, geometry, refine
+
+PLANES = geometry.inverse_depth_planes(64, 0.5, 50.0)
+
+
+def _views(depth_m: float = 2.0, height: int = 40, width: int = 56):
+    """A textured plane: normalised images and per-frame plane homographies at the images' size."""
+    ref, meas, K, world_T_ref, poses = plane_scene(depth_m, height=height, width=width)
+    imgs = [cost_volume.normalize_image(im) for im in [ref, *meas]]
+    homs = [geometry.plane_homographies(K, K, geometry.relative_pose(world_T_ref, T), PLANES) for T in poses]
+    return imgs, homs
+
+
+def _path_loop(cost_hwk: np.ndarray, lo_hw: np.ndarray, p1: float, p2: float, dy: int, dx: int) -> np.ndarray:
+    """One path of the windowed recursion, pixel by pixel in plain Python (the definition)."""
+    h, w, k = cost_hwk.shape
+    out = np.zeros((h, w, k), np.float64)
+    ys = range(h) if dy >= 0 else range(h - 1, -1, -1)
+    xs = range(w) if dx >= 0 else range(w - 1, -1, -1)
+    for y in ys:
+        for x in xs:
+            qy, qx = y - dy, x - dx
+            if not (0 <= qy < h and 0 <= qx < w):
+                out[y, x] = cost_hwk[y, x]
+                continue
+            prev = out[qy, qx]
+            m = prev.min()
+            for j in range(k):
+                plane = lo_hw[y, x] + j
+
+                def at(pl: int) -> float:
+                    i = pl - lo_hw[qy, qx]
+                    return prev[i] if 0 <= i < k else np.inf
+
+                v = min(at(plane), at(plane - 1) + p1, at(plane + 1) + p1, m + p2)
+                out[y, x, j] = cost_hwk[y, x, j] + v - m
+    return out
+
+
+def test_window_planes_centre_the_prior_and_shift_at_the_ends() -> None:
+    prior = np.array([[PLANES[30], PLANES[1], PLANES[62], np.nan]], np.float32)
+    np.testing.assert_array_equal(refine.window_planes(prior, PLANES, 3), [[27, 0, 57, 0]])
+    assert refine.window_planes(prior, PLANES, 40).max() == 0  # wider than the range: every plane
+    with pytest.raises(ValueError, match="window"):
+        refine.window_planes(prior, PLANES, -1)
+
+
+@pytest.mark.usefixtures("backend")
+def test_window_costs_equal_the_full_volume_in_the_window() -> None:
+    imgs, homs = _views()
+    full = cost_volume.cost_volume_fast(imgs[0], imgs[1:], homs, threads=1)
+    lo = np.random.default_rng(1).integers(0, 64 - 7 + 1, full.shape[1:]).astype(np.int32)
+    window = cost_volume.cost_volume_window(imgs[0], imgs[1:], homs, lo, 7, threads=2)
+    np.testing.assert_allclose(window, refine.window_costs(full, lo, 7), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="do not fit"):
+        cost_volume.cost_volume_window(imgs[0], imgs[1:], homs, lo + 1, 7)
+
+
+def test_plane_homographies_are_affine_in_the_inverse_depth() -> None:
+    _, homs = _views()
+    base, delta, step = cost_volume.affine_homographies(homs)
+    np.testing.assert_allclose(base[:, None] + step[None, :, None] * delta[:, None],
+                               np.stack(homs).reshape(2, 64, 9), rtol=1e-12, atol=1e-9)
+    bent = [h.copy() for h in homs]
+    bent[0][5, 0, 0] += 1.0
+    assert cost_volume.affine_homographies(bent) is None
+
+
+@pytest.mark.usefixtures("backend")
+def test_window_sgm_over_every_plane_equals_sgm() -> None:
+    cost = np.random.default_rng(3).uniform(0.0, 3.0, (16, 9, 11)).astype(np.float32)
+    lo = np.zeros((9, 11), np.int32)
+    full = classical.sgm_aggregate(cost, 0.2, 1.5, threads=1).transpose(1, 2, 0)
+    window = refine.window_sgm_aggregate(refine.window_costs(cost, lo, 16), lo, 0.2, 1.5, threads=2)
+    np.testing.assert_allclose(window, full, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize("direction", [(0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)])
+def test_window_sgm_follows_the_recursion_with_shifting_windows(direction: tuple[int, int]) -> None:
+    rng = np.random.default_rng(7)
+    h, w, k = 6, 7, 5
+    cost = rng.uniform(0.0, 2.0, (h, w, k)).astype(np.float32)
+    lo = rng.integers(0, 12, (h, w)).astype(np.int32)  # neighbours' windows overlap, or not at all
+    out = refine.window_sgm_aggregate(cost, lo, 0.3, 1.1, directions=[direction], threads=1)
+    np.testing.assert_allclose(out, _path_loop(cost, lo, 0.3, 1.1, *direction), rtol=1e-5, atol=1e-5)
+
+
+def test_window_sgm_checks_its_inputs() -> None:
+    with pytest.raises(ValueError, match="first planes"):
+        refine.window_sgm_aggregate(np.zeros((3, 4, 5), np.float32), np.zeros((4, 3), np.int32), 1.0, 2.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        refine.window_sgm_aggregate(np.full((3, 4, 5), np.nan, np.float32), np.zeros((3, 4), np.int32), 1.0, 2.0)
+    with pytest.raises(ValueError, match="penalties"):
+        refine.window_sgm_aggregate(np.zeros((3, 4, 5), np.float32), np.zeros((3, 4), np.int32), -1.0, 2.0)
+
+
+@pytest.mark.usefixtures("backend")
+def test_select_in_window_refines_inside_and_keeps_the_prior_on_the_edge() -> None:
+    k = 7
+    total = np.ones((1, 4, k), np.float32)
+    total[0, 0, 2:5] = [0.6, 0.5, 0.6]  # a minimum inside: the parabola's vertex on its plane
+    total[0, 1] = np.linspace(0.2, 0.8, k)  # falling towards the window's lower edge: prior kept
+    total[0, 2] = np.linspace(0.1, 0.7, k)  # the same at plane 0, the range's own edge: it counts
+    # pixel 3: every cost equal: the prior
+    lo = np.array([[20, 20, 0, 20]], np.int32)
+    prior = np.full((1, 4), PLANES[23], np.float32)
+    out = refine.select_in_window(total, lo, PLANES, prior)
+    assert out[0, 0] == pytest.approx(PLANES[23], rel=1e-6)
+    assert out[0, 1] == prior[0, 1] and out[0, 3] == prior[0, 3]
+    assert out[0, 2] == pytest.approx(PLANES[0], rel=1e-6)
+
+
+@pytest.mark.usefixtures("backend")
+def test_hybrid_refine_over_every_plane_equals_sgm_and_keeps_the_prior_without_information() -> None:
+    imgs, homs = _views()
+    full = cost_volume.cost_volume_fast(imgs[0], imgs[1:], homs, threads=1)
+    prior = np.random.default_rng(4).uniform(PLANES[0], PLANES[-1], full.shape[1:]).astype(np.float32)
+    s = 0.25
+    out = refine.hybrid_refine(imgs[0], imgs[1:], homs, PLANES, prior, s, window=63, threads=1)
+    sgm = classical.winner_take_all(classical.sgm_aggregate(full, 2.0 * s, 32.0 * s, threads=1), PLANES)
+    np.testing.assert_allclose(out, sgm, rtol=1e-5, atol=1e-6)
+    blank = [np.zeros_like(imgs[0])] * 3  # every plane alike: nothing to learn from the images
+    np.testing.assert_array_equal(refine.hybrid_refine(blank[0], blank[1:], homs, PLANES, prior, s, 3), prior)
+
+
+@pytest.mark.usefixtures("backend")
+def test_hybrid_refine_finds_the_plane_near_a_rough_prior() -> None:
+    imgs, homs = _views(depth_m=2.0, height=48, width=64)
+    prior = np.full((48, 64), 1.0 / 2.3, np.float32)  # 15 % off: a few planes away
+    out = refine.hybrid_refine(imgs[0], imgs[1:], homs, PLANES, prior, 0.25, window=5, threads=2)
+    inner = out[8:-8, 12:-12]  # where both measurement cameras see the plane
+    assert np.mean(np.abs(1.0 / inner - 2.0) / 2.0 < 0.02) > 0.95
+
+
+@pytest.mark.usefixtures("backend")
+def test_select_in_window_with_a_band_keeps_the_prior_where_the_minimum_is_far_from_it() -> None:
+    k = 7
+    total = np.ones((1, 2, k), np.float32)
+    total[0, :, 5] = 0.0  # the minimum two planes above each prior's
+    lo = np.array([[0, 20]], np.int32)
+    prior = np.array([[PLANES[3], PLANES[23]]], np.float32)
+    # near plane 3 (far from the camera) two planes are +-50 % of inverse depth; near plane 23, ~10 %
+    assert abs(PLANES[5] - PLANES[3]) > 0.3 * PLANES[3] and abs(PLANES[25] - PLANES[23]) < 0.3 * PLANES[23]
+    out = refine.select_in_window(total, lo, PLANES, prior, band=0.3)
+    assert out[0, 0] == prior[0, 0]
+    assert out[0, 1] == pytest.approx(PLANES[25], rel=1e-6)
+    np.testing.assert_allclose(refine.select_in_window(total, lo, PLANES, prior)[0], [PLANES[5], PLANES[25]], rtol=1e-6)
+    with pytest.raises(ValueError, match="band"):
+        refine.select_in_window(total, lo, PLANES, prior, band=-1.0)
