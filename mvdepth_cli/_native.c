@@ -13,6 +13,7 @@
 #include <Python.h>
 
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -475,15 +476,14 @@ HOT static void cost_rows(const float *ref, const float *const *meas, const doub
  * planes: step = inverse depth), so that along a row the position of pixel x on plane d is
  * (b(x) + step[d] g(x)) / (b_z(x) + step[d] g_z(x)) with b, g affine in x. Window slot j of a row is
  * done for all its pixels at once (positions, then `sample_row`), as `cost_rows` does a plane.
- * base, delta: (M, 9) float64; clamps and taps as `positions`. Scratch: (k + 3) w floats. */
-HOT static void window_positions(const double *B, const double *G, const double *step, const int *lo, int j, int y,
-                                 int w, int h, int row_floats, int *restrict offset, float *restrict frac_u,
-                                 float *restrict frac_v) {
+ * base, delta: (M, 9) float64; clamps and taps as `positions`. Scratch: (k + 5) w floats. */
+HOT static void window_positions(const double *B, const double *G, const double *restrict st_x, int y, int w, int h,
+                                 int row_floats, int *restrict offset, float *restrict frac_u, float *restrict frac_v) {
     const double bx = B[1] * y + B[2], by = B[4] * y + B[5], bz = B[7] * y + B[8];
     const double gx = G[1] * y + G[2], gy = G[4] * y + G[5], gz = G[7] * y + G[8];
     const double u_max = w + 1.0, v_max = h + 1.0;
-    for (int x = 0; x < w; x++) {
-        const double st = step[lo[x] + j];
+    for (int x = 0; x < w; x++) { /* contiguous steps: the loop is whole vectors */
+        const double st = st_x[x];
         const double iz = 1.0 / ((B[6] * x + bz) + st * (G[6] * x + gz));
         double u = ((B[0] * x + bx) + st * (G[0] * x + gx)) * iz + 1.0;
         double v = ((B[3] * x + by) + st * (G[3] * x + gy)) * iz + 1.0;
@@ -505,6 +505,7 @@ HOT static void window_cost_rows(const float *ref, const float *const *meas, con
     const int row_floats = (w + 3) * 4;
     float *acc_kw = scratch, *frac_u = scratch + (size_t)k * w, *frac_v = frac_u + w;
     int *offset = (int *)(frac_v + w);
+    double *st_x = (double *)(((uintptr_t)(frac_v + 2 * w) + 7) & ~(uintptr_t)7); /* w doubles, aligned */
 #ifdef HAVE_AVX2_PATH
     const int avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 #endif
@@ -514,9 +515,10 @@ HOT static void window_cost_rows(const float *ref, const float *const *meas, con
         for (int j = 0; j < k; j++) {
             float *acc = acc_kw + (size_t)j * w;
             for (int x = 0; x < w; x++) acc[x] = 0.0f;
+            for (int x = 0; x < w; x++) st_x[x] = step[lo_row[x] + j];
             for (int m = 0; m < n_meas; m++) {
-                window_positions(base + (size_t)m * 9, delta + (size_t)m * 9, step, lo_row, j, y, w, h, row_floats,
-                                 offset, frac_u, frac_v);
+                window_positions(base + (size_t)m * 9, delta + (size_t)m * 9, st_x, y, w, h, row_floats, offset,
+                                 frac_u, frac_v);
 #ifdef HAVE_AVX2_PATH
                 if (avx2)
                     sample_row_avx2(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
@@ -570,6 +572,118 @@ HOT static void window_select(const float *total, const float *cost, const int *
         }
         pos[p] = l + best + offset;
     }
+}
+
+#ifdef HAVE_AVX2_PATH
+/* `window_sgm_core` for kp = 8 or 16 labels (one or two AVX2 vectors), the same arithmetic in the
+ * same order: a path step is six unaligned loads of the predecessor's slot (in place, shifted by
+ * its window's offset), three minima and two adds per vector, and a horizontal minimum. */
+AVX2 static inline float hmin8(__m256 v) {
+    __m128 m = _mm_min_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    m = _mm_min_ps(m, _mm_movehl_ps(m, m));
+    m = _mm_min_ss(m, _mm_shuffle_ps(m, m, 1));
+    return _mm_cvtss_f32(m);
+}
+
+AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *total, int h, int w, int k, int kp,
+                                     float p1, float p2, int backward, unsigned mask, int accumulate) {
+    const int pad = kp + 1, slot = kp + 2 * pad, nv = kp / 8;
+    float *state = malloc(sizeof(float) * (size_t)2 * 4 * w * slot);
+    float *mins = malloc(sizeof(float) * (size_t)2 * 4 * w);
+    if (state == NULL || mins == NULL) {
+        free(state);
+        free(mins);
+        return -1;
+    }
+    for (size_t i = 0; i < (size_t)2 * 4 * w * slot; i++) state[i] = INFINITY;
+    float cbuf[16], sbuf[16];
+    for (int j = 0; j < 16; j++) cbuf[j] = INFINITY;
+    const __m256 vp1 = _mm256_set1_ps(p1);
+    const int s = backward ? -1 : 1;
+#define SLOT(row, dir, x) (state + ((((size_t)(row) * 4 + (dir)) * w) + (x)) * slot + pad)
+#define MIN(row, dir, x) (mins[(((size_t)(row) * 4 + (dir)) * w) + (x)])
+    for (int i = 0; i < h; i++) {
+        const int y = backward ? h - 1 - i : i;
+        const int cur = i & 1, prv = cur ^ 1;
+        for (int jx = 0; jx < w; jx++) {
+            const int x = backward ? w - 1 - jx : jx;
+            const size_t p = (size_t)y * w + x;
+            memcpy(cbuf, cost + p * k, sizeof(float) * (size_t)k);
+            __m256 c[2], sum[2];
+            for (int v = 0; v < nv; v++) {
+                c[v] = _mm256_loadu_ps(cbuf + 8 * v);
+                sum[v] = _mm256_setzero_ps();
+            }
+            for (int dir = 0; dir < 4; dir++) {
+                if (!(mask & (1u << dir))) continue;
+                int px = x, py = y - s, row = prv, has = i > 0;
+                if (dir == 0) {
+                    px = x - s;
+                    py = y;
+                    row = cur;
+                    has = jx > 0;
+                } else if (dir == 1) {
+                    px = x - s;
+                } else if (dir == 2) {
+                    px = x + s;
+                }
+                has = has && px >= 0 && px < w;
+                float *o = SLOT(cur, dir, x);
+                __m256 out[2];
+                if (!has) {
+                    for (int v = 0; v < nv; v++) out[v] = c[v];
+                } else {
+                    const int shift = lo[p] - lo[(size_t)py * w + px];
+                    const float m = MIN(row, dir, px);
+                    const __m256 vm = _mm256_set1_ps(m);
+                    if (shift > kp || shift < -kp) {
+                        const __m256 jump = _mm256_set1_ps((m + p2) - m);
+                        for (int v = 0; v < nv; v++) out[v] = _mm256_add_ps(c[v], jump);
+                    } else {
+                        const float *a = SLOT(row, dir, px) + shift;
+                        const __m256 cap = _mm256_set1_ps(m + p2);
+                        for (int v = 0; v < nv; v++) {
+                            const __m256 mid = _mm256_loadu_ps(a + 8 * v);
+                            const __m256 left = _mm256_add_ps(_mm256_loadu_ps(a + 8 * v - 1), vp1);
+                            const __m256 right = _mm256_add_ps(_mm256_loadu_ps(a + 8 * v + 1), vp1);
+                            const __m256 best = _mm256_min_ps(_mm256_min_ps(left, right), mid);
+                            out[v] = _mm256_add_ps(c[v], _mm256_sub_ps(_mm256_min_ps(best, cap), vm));
+                        }
+                    }
+                }
+                __m256 lowest = out[0];
+                for (int v = 0; v < nv; v++) {
+                    _mm256_storeu_ps(o + 8 * v, out[v]);
+                    sum[v] = _mm256_add_ps(sum[v], out[v]);
+                    lowest = _mm256_min_ps(lowest, out[v]);
+                }
+                MIN(cur, dir, x) = hmin8(lowest);
+            }
+            for (int v = 0; v < nv; v++) _mm256_storeu_ps(sbuf + 8 * v, sum[v]);
+            float *t = total + p * k;
+            if (accumulate)
+                for (int j = 0; j < k; j++) t[j] += sbuf[j];
+            else
+                for (int j = 0; j < k; j++) t[j] = sbuf[j];
+        }
+    }
+#undef SLOT
+#undef MIN
+    free(state);
+    free(mins);
+    return 0;
+}
+#endif
+
+/* The windowed SGM pass on the fastest path this CPU has. */
+static int window_sgm_dispatch(const float *cost, const int *lo, float *total, int h, int w, int k, float p1,
+                               float p2, int backward, unsigned mask, int accumulate) {
+#ifdef HAVE_AVX2_PATH
+    const int kp = (k + 7) / 8 * 8;
+    if (kp <= 16 && __builtin_cpu_supports("avx2"))
+        return window_sgm_pass_avx2(cost, lo, total, h, w, k, kp, p1, p2, backward, mask, accumulate);
+#endif
+    return window_sgm_pass(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
 }
 
 /* ---------------------------------------------------------------- depth maps -------------- */
@@ -913,7 +1027,7 @@ static PyObject *py_window_sgm_pass(PyObject *self, PyObject *args) {
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
-        rc = window_sgm_pass(cost.buf, lo.buf, total.buf, h, w, k, p1, p2, backward, mask & 15u, accumulate);
+        rc = window_sgm_dispatch(cost.buf, lo.buf, total.buf, h, w, k, p1, p2, backward, mask & 15u, accumulate);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&cost);
@@ -955,7 +1069,7 @@ static PyObject *py_window_cost_rows(PyObject *self, PyObject *args) {
     }
     bufs = calloc((size_t)n_meas, sizeof(Py_buffer));
     ptrs = calloc((size_t)n_meas, sizeof(float *));
-    scratch = malloc(sizeof(float) * ((size_t)k + 3) * w);
+    scratch = malloc(sizeof(float) * ((size_t)k + 5) * w + 8);
     if (bufs == NULL || ptrs == NULL || scratch == NULL) {
         rc = -1;
         goto done;

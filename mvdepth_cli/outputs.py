@@ -25,6 +25,12 @@ class FrameOutputs:
         return [self.invdepth_exr, self.depth_png, self.preview_png]
 
 
+def png_range_note(depth_scale: float) -> str:
+    """Which depths a uint16 PNG at this scale cannot hold: codes rint(depth x scale) outside 1..65535."""
+    return (f"outside what a uint16 PNG holds at scale {depth_scale:g} (depth x scale must round to 1..65535: "
+            f"{0.5 / depth_scale:.3g} to {65535.5 / depth_scale:.3g} m)")
+
+
 def output_paths(out_dir: Path, stem: str) -> list[Path]:
     """The three files a frame named `stem` produces in `out_dir`."""
     return [Path(out_dir) / f"{stem}{s}" for s in OUTPUT_SUFFIXES]

@@ -12,10 +12,12 @@ import numpy as np
 
 from .depth_io import read_rgb
 from .errors import MvdepthError, MvdepthWarning, file_error
-from .outputs import FrameOutputs, ensure_out_dir, write_frame_outputs
+from .outputs import FrameOutputs, ensure_out_dir, png_range_note, write_frame_outputs
 from .parsers import check_baseline, check_pose_units, read_intrinsics, read_poses
 from .predictor import DEFAULT_METHOD, Predictor
 from .sanity import check_depth_range, check_overlap, check_parallax
+
+MIN_IMAGE_PX = 8  # smaller images hold too few pixels for a cost volume to tell depths apart
 
 
 @dataclass
@@ -29,6 +31,10 @@ def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequen
     """Read and check everything before any output is written -> (images, Ks, poses)."""
     paths = [Path(ref), *[Path(m) for m in meas]]
     images = [read_rgb(p) for p in paths]
+    for p, img in zip(paths, images):
+        if min(img.shape[:2]) < MIN_IMAGE_PX:
+            raise file_error(p, f"is {img.shape[1]}x{img.shape[0]} pixels: too small to match between views "
+                                f"(at least {MIN_IMAGE_PX}x{MIN_IMAGE_PX})")
     if len(intrinsics) not in (1, len(paths)):
         raise MvdepthError(f"--intrinsics given {len(intrinsics)} times for {len(paths)} images: "
                            "give it once for all images or once per image")
@@ -80,6 +86,6 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
     out_dir = ensure_out_dir(out_dir)
     outputs = write_frame_outputs(out_dir, paths[0].stem, inv, depth_scale)
     if outputs.n_clipped:
-        warnings.warn(f"{outputs.depth_png}: {outputs.n_clipped} pixels are too far for a uint16 PNG at scale "
-                      f"{depth_scale:g} and were written as 0 (invalid); the EXR keeps them", MvdepthWarning, stacklevel=2)
+        warnings.warn(f"{outputs.depth_png}: {outputs.n_clipped} pixels have depths {png_range_note(depth_scale)} "
+                      "and were written as 0 (invalid); the EXR keeps them", MvdepthWarning, stacklevel=2)
     return PredictResult(inv, outputs, dict(predictor.last_timings))

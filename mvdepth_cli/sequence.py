@@ -45,7 +45,7 @@ from .errors import MvdepthError, MvdepthWarning, file_error
 from .evaluation import align_pair
 from .geometry import baseline_m, view_angle_deg
 from .metrics import FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics
-from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, output_paths, write_frame_outputs
+from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, output_paths, png_range_note, write_frame_outputs
 from .pointcloud import POINTS_SUFFIX, PlyStream, frame_points, world_points
 from .predictor import DEFAULT_METHOD, MIN_BASELINE_M, NETWORK_METHODS, Predictor
 from .sanity import SATURATED_FRACTION, check_sequence_overlap, saturated_fractions
@@ -442,7 +442,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                       "unit than metres, or the baselines too small", MvdepthWarning, stacklevel=2)
     stage_s["write"] = writer.busy_s
     if n_clipped_frames := len(clipped):
-        warnings.warn(f"{out}: {n_clipped_frames} depth PNGs have pixels too far for uint16 at scale {depth_scale:g}, "
+        warnings.warn(f"{out}: {n_clipped_frames} depth PNGs have pixels with depths {png_range_note(depth_scale)}, "
                       "written as 0 (invalid); the EXRs keep them", MvdepthWarning, stacklevel=2)
 
     mean = mean_of_rows(rows_nk[has_gt]) if has_gt.any() else None

@@ -70,6 +70,24 @@ def test_planesweep_recovers_the_plane_depth(scene_paths, tmp_path):
     assert (np.abs(depth - DEPTH_M) / DEPTH_M < 0.05).mean() > 0.9
 
 
+def test_depth_scale_too_small_for_the_png_says_near_not_far(scene_paths, tmp_path):
+    # at 1e-6 every depth of a few metres rounds to code 0: the pixels are too *near* for that scale
+    result = CliRunner().invoke(cli, _args(scene_paths, tmp_path / "out", "--method", "planesweep",
+                                           "--depth-scale", "1e-6"))
+    assert result.exit_code == 0, result.output
+    assert "outside what a uint16 PNG holds at scale 1e-06" in result.output
+    assert "5e+05 to 6.55e+10 m" in result.output and "too far" not in result.output
+
+
+def test_tiny_image_is_refused_for_its_size(scene_paths, tmp_path):
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.full((1, 1, 3), 128, np.uint8))
+    paths = dict(scene_paths, images=[tiny, *scene_paths["images"][1:]])
+    result = CliRunner().invoke(cli, _args(paths, tmp_path / "out", "--method", "planesweep"))
+    _assert_one_line_error(result, "tiny.png", "1x1 pixels", "too small")
+    assert "camera-to-world" not in result.output and not (tmp_path / "out").exists()
+
+
 def test_depth_scale_option(scene_paths, tmp_path):
     out = tmp_path / "out"
     assert _run(_args(scene_paths, out, "--method", "planesweep", "--depth-scale", "1000")).exit_code == 0

@@ -177,7 +177,7 @@ def test_metrics_are_those_of_the_written_depth_against_ground_truth(reference, 
     assert mean_of_rows(table) == expected
 
 
-@pytest.mark.filterwarnings("ignore:.*too far for uint16")
+@pytest.mark.filterwarnings("ignore:.*outside what a uint16 PNG holds")
 def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path, weights: Path,
                                                      tmp_path: Path) -> None:
     out = tmp_path / "out"

@@ -60,8 +60,12 @@ def _volume_inputs(n_meas: int = 2):
     return normalize_image(ref), [normalize_image(m) for m in meas], homs
 
 
+@pytest.mark.parametrize("path", ["native", "opencv"])
 @pytest.mark.parametrize("n_meas", [1, 3])
-def test_threaded_cost_volume_equals_serial(n_meas):
+def test_threaded_cost_volume_equals_serial(n_meas, path, monkeypatch):
+    # one path for every thread count: the run-time choice between them is a timing, and their
+    # numbers agree to float32 rounding only
+    monkeypatch.setenv("MVDEPTH_COST_PATH", path)
     ref_n, meas_n, homs = _volume_inputs(n_meas)
     serial = cost_volume_fast(ref_n, meas_n, homs, threads=1)
     for threads in (2, 3, 64):
