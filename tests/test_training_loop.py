@@ -89,6 +89,27 @@ def test_resume_without_a_run_is_a_one_line_error(tmp_path):
     assert r.exit_code != 0 and "nothing to resume" in r.output and "Traceback" not in r.output
 
 
+def test_train_into_a_run_folder_needs_resume_or_overwrite(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", *SMALL, "--out", str(out), "--iterations", "2", "--checkpoint-every", "2", "--val-every", "2"]
+    assert CliRunner().invoke(cli, args).exit_code == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    log = (out / "log.jsonl").read_text()
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code != 0 and "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
+    assert "already holds a training run" in r.output and "--resume" in r.output and "--overwrite" in r.output
+    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before  # nothing touched
+    r = CliRunner().invoke(cli, [*args, "--resume", "--overwrite"])
+    assert r.exit_code != 0 and "give one of them" in r.output
+    r = CliRunner().invoke(cli, [*args[:-4], "--checkpoint-every", "1", "--val-every", "1", "--overwrite"])
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [row["it"] for row in rows if "loss" in row and "val" not in row] == [1, 2]  # one run, not appended
+    assert (out / "log.jsonl").read_text() != log
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["iter-0000001.safetensors",
+                                                                     "iter-0000002.safetensors"]
+
+
 def test_two_process_gloo_run_keeps_ranks_identical(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}

@@ -32,11 +32,22 @@ def _finite_or_none(ctx: click.Context, param: click.Parameter, value: float | N
     return None if value is None else _finite(ctx, param, value)
 
 
+RUN_FILES = ("last.pt", "last.safetensors", "best.safetensors", "config.json", "log.jsonl", "loss.png")
+
+
+def run_files(out: Path) -> list[Path]:
+    """The files of a training run in `out` (its state, models, config, log, curve and checkpoints)."""
+    found = [out / name for name in RUN_FILES if (out / name).is_file()]
+    checkpoints = out / "checkpoints"
+    return found + (sorted(checkpoints.glob("iter-*.safetensors")) if checkpoints.is_dir() else [])
+
+
 def check_before_writing(data: list[Path], synthetic: int, init: Path | None, out: Path, resume: bool,
-                         planes: int, width: float, cost_rank: int | None = None) -> None:
+                         planes: int, width: float, cost_rank: int | None = None, overwrite: bool = False) -> None:
     """Refuse bad inputs before the run folder is made: no data, --init weights that cannot be read
     or do not fit the network asked for, a --resume state that cannot be read, --data folders that
-    cannot be read, have no ground-truth depth or hold a bad image or depth file (headers checked).
+    cannot be read, have no ground-truth depth or hold a bad image or depth file (headers checked),
+    and a run folder that already holds a run unless it is resumed or `overwrite` is given.
     The folders' warnings (poses that look like millimetres, a static camera) are given here."""
     from ..checkpoint import load_model, read_torch_file
     from ..datasets import open_sequence
@@ -46,6 +57,11 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
     existing = next(p for p in (out, *out.absolute().parents) if p.exists())
     if not existing.is_dir():
         raise file_error(out, f"cannot create the run folder: {existing} is not a folder")
+    if resume and overwrite:
+        raise MvdepthError("--resume continues the run in --out and --overwrite replaces it: give one of them")
+    if not resume and not overwrite and (found := run_files(out)):
+        raise file_error(out, f"already holds a training run ({len(found)} files, e.g. {found[0].name}): give --resume "
+                              "to continue it, another --out, or --overwrite to replace it")
     if init is not None and not resume:
         _, settings = load_model(init)
         if (settings.n_planes, settings.width) != (planes, width):
@@ -98,6 +114,8 @@ def _range(value: str) -> tuple[int, int]:
 @click.option("--init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Start from these weights (project checkpoint or the authors' opensource_model.pth.tar).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace a run already in --out (its state, models, log and checkpoints are deleted first).")
 @click.option("--set-lr", type=click.FloatRange(min=0, min_open=True), default=None, callback=_finite_or_none,
               help="Continue at this learning rate (with --resume: a final low-rate stage; the plateau rule goes on "
                    "from it).")
@@ -129,7 +147,8 @@ def _range(value: str) -> tuple[int, int]:
 @click.option("--no-flip", is_flag=True, help="Switch off flip augmentation.")
 @click.option("--no-zoom", is_flag=True, help="Switch off zoom augmentation.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, set_lr, val_fraction, val_max,
+def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, overwrite, set_lr,
+            val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
             synthetic_clean, cost_rank, no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
@@ -138,7 +157,10 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
     """
     from ..training.loop import TrainConfig, train
 
-    check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank)
+    check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
+    if overwrite:
+        for path in run_files(out):
+            path.unlink()
     cfg = TrainConfig(out=out, data=list(data), synthetic=synthetic, iterations=iterations, batch_size=batch_size,
                       lr=lr, planes=planes, width=width, size=size, init=init, resume=resume, set_lr=set_lr,
                       val_fraction=val_fraction, val_max=val_max, precision=precision, device=device, workers=workers,
