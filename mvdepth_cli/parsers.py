@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import MvdepthError, MvdepthWarning, file_error
-from .geometry import is_rotation, make_K, quat_to_rot
+from .geometry import ROTATION_TOL, is_rotation, make_K, quat_to_rot
 
 MAX_DT_S = 0.02  # TUM's associate.py default
 # Published freiburg calibrations (fx, fy, cx, cy) of the 640x480 TUM RGB-D colour images.
@@ -118,8 +118,20 @@ def _check_translation(T: np.ndarray, path: str | Path, line: int | None) -> np.
     return T
 
 
+REORTHONORMALISE_BELOW = 1e-2  # rotations this close to orthonormal are rounded exports: fixed, with a warning
+
+
+def rotation_deviation(R: np.ndarray) -> float:
+    """How far a 3x3 matrix is from a rotation: max over |R^T R - I| and |det R - 1|."""
+    R = np.asarray(R, np.float64)
+    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+
+
 def _matrix_pose(values: np.ndarray, path: str | Path, line: int | None) -> np.ndarray:
-    """12 (3x4) or 16 (4x4) row-major numbers -> 4x4, checking the rotation and the last row."""
+    """12 (3x4) or 16 (4x4) row-major numbers -> 4x4, checking the rotation and the last row. A
+    rotation off by less than `REORTHONORMALISE_BELOW` (poses printed to 3 decimals) is replaced by
+    the nearest rotation (SVD) with a warning naming the file; one further off is refused, saying by
+    how much and the tolerance."""
     T = np.eye(4)
     T[: len(values) // 4] = values.reshape(-1, 4)
     if len(values) == 16 and np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
@@ -128,7 +140,15 @@ def _matrix_pose(values: np.ndarray, path: str | Path, line: int | None) -> np.n
     T[3] = [0.0, 0.0, 0.0, 1.0]  # exactly, not within the tolerance
     R = T[:3, :3]
     if np.abs(R).max() > 1.01 or not is_rotation(R):
-        raise file_error(path, "rotation part of the pose is not a rotation (not orthonormal with det +1)", line)
+        deviation = rotation_deviation(R) if np.abs(R).max() <= 1e6 else np.inf
+        if deviation >= REORTHONORMALISE_BELOW or np.linalg.det(R) <= 0:
+            raise file_error(path, f"rotation part of the pose is not a rotation (not orthonormal with det +1): "
+                                   f"R^T R - I or det R - 1 is off by {deviation:.3g}, the tolerance is "
+                                   f"{ROTATION_TOL:g} (up to {REORTHONORMALISE_BELOW:g} is fixed with a warning)", line)
+        U, _, Vt = np.linalg.svd(R)
+        T[:3, :3] = U @ Vt
+        warnings.warn(f"{path}: rotations off orthonormal by up to {REORTHONORMALISE_BELOW:g} (as poses printed to few "
+                      "decimals are) were replaced by the nearest rotations", MvdepthWarning, stacklevel=3)
     return _check_translation(T, path, line)
 
 

@@ -83,6 +83,37 @@ def test_quaternion_is_normalised_when_near_unit(tmp_path: Path) -> None:
     np.testing.assert_allclose(T[:3, :3], ROT_Z90_T[:3, :3], atol=1e-12)
 
 
+def test_rotation_printed_to_three_decimals_is_fixed_with_one_warning(tmp_path: Path) -> None:
+    import warnings as _w
+
+    from mvdepth_cli.errors import MvdepthWarning
+    from mvdepth_cli.geometry import is_rotation, quat_to_rot
+
+    rng = np.random.default_rng(0)
+    while True:  # the first random rotation that 3 decimals put off by more than the 1e-3 tolerance
+        q = rng.normal(size=4)
+        R = quat_to_rot(q / np.linalg.norm(q))
+        rounded = np.round(R, 3)
+        if not is_rotation(rounded):
+            break
+    text = "".join(" ".join(f"{v:.3f}" for v in np.hstack([rounded, [[0.0], [1.0], [2.0]]]).ravel()) + "\n"
+                   for _ in range(3))
+    p = write(tmp_path, text)
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("default")
+        poses = read_poses(p)
+    assert all(is_rotation(T[:3, :3], 1e-9) for T in poses)
+    np.testing.assert_allclose(poses[0][:3, :3], R, atol=2e-3)
+    messages = [str(w.message) for w in caught if issubclass(w.category, MvdepthWarning)]
+    assert len(messages) == 1 and "nearest rotations" in messages[0] and str(p) in messages[0]
+
+
+def test_rotation_far_off_says_by_how_much_and_the_tolerance(tmp_path: Path) -> None:
+    p = write(tmp_path, "1.05 0 0 0 0 1 0 0 0 0 1 0\n")
+    with raises_at(p, 1, "off by 0.103, the tolerance is 0.001"):
+        read_poses(p)
+
+
 @pytest.mark.parametrize(
     "text, line, fragment",
     [
