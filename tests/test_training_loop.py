@@ -110,6 +110,14 @@ def test_train_into_a_run_folder_needs_resume_or_overwrite(tmp_path):
                                                                      "iter-0000002.safetensors"]
 
 
+def test_too_few_samples_is_a_one_line_error_and_leaves_no_folder(tmp_path):
+    for extra in (["--synthetic", "1"], ["--val-fraction", "0.99"]):
+        out = tmp_path / f"run{len(extra[1])}"
+        r = CliRunner().invoke(cli, ["train", *SMALL, *extra, "--out", str(out), "--iterations", "2"])
+        assert r.exit_code != 0 and "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
+        assert "too few to train" in r.output and not out.exists()
+
+
 def test_two_process_gloo_run_keeps_ranks_identical(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}

@@ -148,8 +148,6 @@ def train(cfg: TrainConfig) -> Path:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     out = Path(cfg.out)
     main_rank = rank == 0
-    if main_rank:
-        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     w, h = cfg.size
     if w % 32 or h % 32:
@@ -195,6 +193,13 @@ def train(cfg: TrainConfig) -> Path:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
 
     train_set, val_set = _datasets(cfg, settings)
+    if len(train_set) < world:  # before the run folder exists: a refused run leaves nothing behind
+        held = f", {len(val_set)} held out for validation by --val-fraction {cfg.val_fraction:g}" if len(val_set) else ""
+        raise MvdepthError(f"{len(train_set)} training samples{held}: too few to train"
+                           f"{f' on {world} processes' if world > 1 else ''}; give more data or --synthetic "
+                           "samples, or a smaller --val-fraction")
+    if main_rank:
+        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     val_items = [val_set[i] for i in range(len(val_set))] if main_rank else []  # made once, reused
     sampler = ResumableSampler(len(train_set), cfg.seed, start=iteration * cfg.batch_size, rank=rank, world_size=world,
                                repeats=train_set.repeats, group=cfg.batch_size, interleave=max(1, cfg.workers))
