@@ -118,6 +118,25 @@ def test_too_few_samples_is_a_one_line_error_and_leaves_no_folder(tmp_path):
         assert "too few to train" in r.output and not out.exists()
 
 
+def test_resume_takes_the_runs_options_and_refuses_conflicting_ones(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", *SMALL, "--out", str(out), "--iterations", "2", "--checkpoint-every", "2", "--val-every", "2"]
+    assert CliRunner().invoke(cli, args).exit_code == 0
+    config = (out / "config.json").read_text()
+    for extra, needle in ((["--lr", "0.5"], "--lr 0.5"), (["--size", "96x64"], "--size (96, 64)"),
+                          (["--width", "0.125"], "--width 0.125"), (["--no-flip"], "--no-flip True")):
+        r = CliRunner().invoke(cli, [*args, "--resume", *extra])
+        assert r.exit_code != 0 and "Traceback" not in r.output and needle in r.output, r.output
+        assert "the run has" in r.output and len(r.output.strip().splitlines()) == 1
+        assert (out / "config.json").read_text() == config  # refused before anything is written
+    # only --out, --resume and what may change: the run's own options, not the defaults
+    r = CliRunner().invoke(cli, ["train", "--out", str(out), "--resume", "--iterations", "3", "--quiet",
+                                 "--workers", "0"])
+    assert r.exit_code == 0, r.output
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["size"] == [64, 64] and saved["width"] == 0.0625 and saved["synthetic"] == 40
+
+
 def test_two_process_gloo_run_keeps_ranks_identical(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}

@@ -1,6 +1,7 @@
 """`mvdepth train`: a thin wrapper over `mvdepth_cli.training.loop.train`."""
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from pathlib import Path
@@ -86,6 +87,53 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
         seq.check_files(range(len(seq)), with_depth)
 
 
+# what a run is made of: on --resume these come from the run's config.json; given on the command
+# line with another value they are refused (--iterations, --set-lr, --precision, --device, --workers,
+# --checkpoint-every, --val-every and --quiet may change)
+FIXED_ON_RESUME = ("data", "synthetic", "batch_size", "lr", "planes", "width", "size", "val_fraction", "val_max",
+                   "seed", "plateau_after", "patience", "synthetic_meas", "repeats", "synthetic_clean", "cost_rank")
+AUGMENT_FLAGS = {"no_photometric": "photometric", "no_depth_range": "depth_range", "no_flip": "flips",
+                 "no_zoom": "zoom"}
+
+
+def _comparable(name: str, value):
+    if name == "data":
+        return tuple(str(Path(v)) for v in value)
+    if isinstance(value, (list, tuple)):
+        return tuple(value)
+    return value
+
+
+def resume_options(out: Path, given: dict, explicit: set[str]) -> dict:
+    """The options of the run in `out` (its config.json) for the names of FIXED_ON_RESUME and the
+    augmentation flags, `given` where the run has no record; refuses any given on the command line
+    (`explicit`) with another value, naming each."""
+    config_path = out / "config.json"
+    if not config_path.is_file():
+        return given
+    try:
+        saved = json.loads(config_path.read_text())
+    except (OSError, ValueError) as e:
+        raise file_error(config_path, f"cannot be read as the run's options ({e})") from None
+    chosen, conflicts = dict(given), []
+    recorded = {name: saved[name] for name in FIXED_ON_RESUME if name in saved}
+    recorded.update({flag: not saved["augment"][key] for flag, key in AUGMENT_FLAGS.items()
+                     if key in saved.get("augment", {})})
+    for name, value in recorded.items():
+        if name == "data":
+            value = [Path(v) for v in value]
+        elif isinstance(value, list):
+            value = tuple(value)
+        if name in explicit and _comparable(name, given[name]) != _comparable(name, value):
+            flag = "--" + name.replace("_", "-")
+            conflicts.append(f"{flag} {given[name]!r} (the run has {value!r})")
+        chosen[name] = value
+    if conflicts:
+        raise file_error(out, "--resume continues the run as it was made, but " + "; ".join(conflicts) +
+                         ": drop them, or start another run (a new --out); --set-lr changes the learning rate")
+    return chosen
+
+
 def _range(value: str) -> tuple[int, int]:
     try:
         lo, _, hi = value.partition("-")
@@ -157,6 +205,15 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
     """
     from ..training.loop import TrainConfig, train
 
+    if resume:
+        ctx = click.get_current_context()
+        names = (*FIXED_ON_RESUME, *AUGMENT_FLAGS)
+        given = {name: ctx.params[name] for name in names}
+        explicit = {name for name in names if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
+        chosen = resume_options(out, given, explicit)
+        data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
+            synthetic_meas, repeats, synthetic_clean, cost_rank, no_photometric, no_depth_range, no_flip, no_zoom = \
+            (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
         for path in run_files(out):
