@@ -3,7 +3,7 @@
 For every `every`-th frame with a usable measurement frame it writes `S.invdepth.exr`, `S.depth.png`,
 `S.preview.png` (and `S.points.ply` with point clouds), then `frames.csv` and `summary.json`, which
 depend only on the inputs and settings, and `timing.json`. frames.csv has one row per selected frame
-in order: frame, index (among the posed frames), status (done | skipped), note (why skipped), then
+in order: frame, index (its place in the recording, frames left out for want of a pose counted), status (done | skipped), note (why skipped), then
 per measurement frame its name, baseline (m) and view angle (deg), then `metrics.FRAME_KEYS` where
 the folder has ground-truth depth (prediction resized to it, nearest; valid 0.1-50 m).
 
@@ -210,10 +210,16 @@ def _csv_header(n_meas: int, scored: bool) -> list[str]:
     return cols + (list(FRAME_KEYS) if scored else [])
 
 
+def _position(seq: Sequence, i: int) -> int:
+    """Frame i's place in the recording (frames a reader left out, e.g. without a pose, counted)."""
+    position = seq.frames[i].position
+    return i if position is None else position
+
+
 def _csv_row(seq: Sequence, i: int, meas: list[int], n_meas: int, scored: bool, note: str = "",
              metrics: dict[str, float] | None = None) -> list[str]:
     T = seq.frames[i].world_T_cam
-    row = [seq.frames[i].name, str(i), "skipped" if note else "done", note]
+    row = [seq.frames[i].name, str(_position(seq, i)), "skipped" if note else "done", note]
     for k in range(n_meas):
         if k < len(meas):
             T_m = seq.frames[meas[k]].world_T_cam
@@ -278,7 +284,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     keyframes = measurement_keyframes(seq.poses, min_angle, min_baseline)
     meas_of = select_measurement_frames(seq.poses, min_angle, min_baseline, measurements,
                                         min_used_baseline_m=MIN_BASELINE_M)
-    selected = range(0, len(seq), every)
+    selected = [i for i in range(len(seq)) if _position(seq, i) % every == 0]  # every N-th of the recording
     processed = [i for i in selected if meas_of[i]]
     # every file the run reads is checked before anything is written (headers only: fast)
     size = seq.check_files(sorted({k for i in processed for k in (i, *meas_of[i])}), processed)

@@ -335,3 +335,25 @@ def test_millimetre_poses_and_static_camera_warn(tmp_path: Path) -> None:
     (root / "poses.txt").write_text("\n".join(flat(np.eye(4)) for _ in range(N)) + "\n")
     warnings = open_sequence(root).warnings
     assert len(warnings) == 1 and "no baseline" in warnings[0]
+
+
+def test_7scenes_every_and_index_count_the_frames_without_a_pose(tmp_path: Path) -> None:
+    import csv
+
+    from click.testing import CliRunner
+
+    from mvdepth_cli.cli import cli
+
+    root = write_7scenes(tmp_path / "s", n=8)
+    (root / "frame-000002.pose.txt").unlink()  # a gap: positions after it must not shift
+    seq = open_sequence(root)
+    assert [f.position for f in seq.frames] == [0, 1, 3, 4, 5, 6, 7]
+    out = tmp_path / "out"
+    r = CliRunner().invoke(cli, ["sequence", str(root), "--out", str(out), "--every", "3", "--method", "planesweep",
+                                 "--min-baseline", "0", "--min-angle", "0"])
+    assert r.exit_code == 0, r.output
+    with open(out / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    # every 3rd frame of the recording: positions 0, 3, 6 (2 has no pose, so is not there to pick)
+    assert [(row["frame"], row["index"]) for row in rows] == [("frame-000000", "0"), ("frame-000003", "3"),
+                                                              ("frame-000006", "6")]

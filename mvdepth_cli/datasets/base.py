@@ -28,6 +28,7 @@ class Frame:
     K: np.ndarray
     depth_scale: float = 1000.0
     depth_invalid: tuple[int, ...] = (0,)
+    position: int | None = None  # its place in the recording, frames left out (no pose) counted; None = its index
 
 
 @dataclass

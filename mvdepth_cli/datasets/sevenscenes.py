@@ -46,7 +46,7 @@ def read(folder: Path, intrinsics: str | Path | None = None) -> Sequence:
     if intrinsics is None:
         notes.append(COLOUR_NOTE)
     frames, skipped = [], []
-    for _, stem, image in colour:
+    for position, (_, stem, image) in enumerate(colour):
         pose_path = folder / f"{stem}.pose.txt"
         if not pose_path.is_file():
             skipped.append(f"{stem}: no {pose_path.name}")
@@ -58,7 +58,7 @@ def read(folder: Path, intrinsics: str | Path | None = None) -> Sequence:
         depth = folder / f"{stem}.depth.png"
         frames.append(Frame(name=stem, image_path=image, depth_path=depth if depth.is_file() else None,
                             world_T_cam=world_T_cam, K=K.copy(), depth_scale=DEPTH_SCALE,
-                            depth_invalid=DEPTH_INVALID))
+                            depth_invalid=DEPTH_INVALID, position=position))
     if skipped:
         notes.append(f"{len(skipped)} of {len(colour)} frames have no usable pose and are skipped")
     return finish(Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames,
