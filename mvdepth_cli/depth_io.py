@@ -123,12 +123,21 @@ def _read_file_bytes(path: Path) -> bytes:
     return data
 
 
+EXIF_ORIENTATIONS = {2: "mirrored", 3: "rotated 180 degrees", 4: "flipped upside down",
+                     5: "mirrored and rotated 90 degrees", 6: "rotated 90 degrees clockwise",
+                     7: "mirrored and rotated 90 degrees clockwise", 8: "rotated 90 degrees counter-clockwise"}
+
+
 def _decode_image(path: Path) -> np.ndarray:
     """Decode any OpenCV-readable image unchanged (bit depth, channels; BGR order; no EXIF rotation)."""
     data = _read_file_bytes(path)
     # The header check refuses cut-off files (libjpeg pads a cut-off JPEG with grey and only prints
     # a warning) and images too large to decode, with the same rules as a sequence's preflight.
-    header_from_bytes(path, data)
+    header = header_from_bytes(path, data)
+    if header is not None and header.orientation != 1:
+        warnings.warn(f"{path}: its EXIF orientation ({header.orientation}: {EXIF_ORIENTATIONS[header.orientation]} for "
+                      f"display) is ignored: the image is used as stored, {header.width}x{header.height}, and the "
+                      "intrinsics must describe it so", ConversionWarning, stacklevel=3)
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as e:

@@ -36,6 +36,28 @@ class ImageHeader:
     bit_depth: int
     channels: int
     format: str  # "png" | "jpeg"
+    orientation: int = 1  # EXIF orientation (JPEG): 1 = as stored; 2-8 = mirrored and / or rotated for display
+
+
+def _exif_orientation(app1: bytes) -> int:
+    """The orientation tag (0x0112) of an APP1 segment's EXIF block; 1 where there is none or it is unreadable."""
+    if not app1.startswith(b"Exif\x00\x00"):
+        return 1
+    tiff = app1[6:]
+    order = {b"II": "<", b"MM": ">"}.get(tiff[:2])
+    if order is None:
+        return 1
+    try:
+        (ifd,) = struct.unpack(order + "I", tiff[4:8])
+        (count,) = struct.unpack(order + "H", tiff[ifd:ifd + 2])
+        for k in range(count):
+            tag, kind = struct.unpack(order + "HH", tiff[ifd + 2 + 12 * k:ifd + 6 + 12 * k])
+            if tag == 0x0112 and kind == 3:  # SHORT
+                (value,) = struct.unpack(order + "H", tiff[ifd + 10 + 12 * k:ifd + 12 + 12 * k])
+                return int(value) if 1 <= value <= 8 else 1
+    except struct.error:
+        return 1
+    return 1
 
 
 def _open_checked(path: Path):  # noqa: ANN202 - a binary file object
@@ -71,6 +93,7 @@ def _png(path: Path, f, size: int) -> ImageHeader:  # noqa: ANN001
 def _jpeg(path: Path, f, size: int) -> ImageHeader:  # noqa: ANN001
     pos = 2
     found: ImageHeader | None = None
+    orientation = 1
     while found is None:
         f.seek(pos)
         marker = f.read(2)
@@ -94,7 +117,9 @@ def _jpeg(path: Path, f, size: int) -> ImageHeader:  # noqa: ANN001
             if len(sof) < 6:
                 raise file_error(path, "truncated JPEG header")
             precision, height, width, channels = struct.unpack(">BHHB", sof)
-            found = ImageHeader(width, height, precision, channels, "jpeg")
+            found = ImageHeader(width, height, precision, channels, "jpeg", orientation)
+        elif kind == 0xE1 and length >= 2:  # APP1: EXIF, before the frame header
+            orientation = max(orientation, _exif_orientation(f.read(min(length - 2, 65533))))
         elif length < 2:
             raise file_error(path, "malformed JPEG (bad segment length)")
         pos += 2 + length

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mvdepth_cli import depth_io, native
+from mvdepth_cli import depth_io, image_header, native
 from mvdepth_cli.depth_io import ConversionWarning
 from mvdepth_cli.errors import MvdepthError
 
@@ -273,3 +273,22 @@ def test_atomic_write_replaces_and_keeps_permissions(tmp_path: Path) -> None:
     umask = os.umask(0)
     os.umask(umask)
     assert os.stat(target).st_mode & 0o777 == 0o666 & ~umask  # as open() would, not mkstemp's 0600
+
+
+def test_exif_orientation_is_reported_as_ignored(tmp_path) -> None:
+    import struct
+
+    jpg = cv2.imencode(".jpg", np.full((36, 54, 3), 90, np.uint8))[1].tobytes()
+    tiff = b"MM\x00\x2a" + struct.pack(">I", 8) + struct.pack(">H", 1) + struct.pack(">HHIHH", 0x0112, 3, 1, 6, 0) \
+        + struct.pack(">I", 0)
+    app1 = b"Exif\x00\x00" + tiff
+    path = tmp_path / "phone.jpg"
+    path.write_bytes(jpg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpg[2:])
+    assert image_header.read_header(path).orientation == 6
+    with pytest.warns(depth_io.ConversionWarning, match=r"phone\.jpg: its EXIF orientation \(6: rotated 90 degrees "
+                                                        r"clockwise for display\) is ignored.*54x36"):
+        rgb = depth_io.read_rgb(path)
+    assert rgb.shape == (36, 54, 3)  # as stored
+    plain = tmp_path / "plain.jpg"
+    plain.write_bytes(jpg)
+    assert image_header.read_header(plain).orientation == 1
