@@ -72,6 +72,18 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     assert any("val" in r and "l1_inv" in r["val"] for r in rows)
 
 
+def test_resume_after_a_stop_past_the_checkpoint_logs_each_step_once(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", *SMALL, "--out", str(out), "--val-every", "2", "--checkpoint-every", "2"]
+    assert CliRunner().invoke(cli, [*args, "--iterations", "2"]).exit_code == 0
+    with open(out / "log.jsonl", "a") as f:  # what a run stopped at iteration 3, after its checkpoint at 2, logged
+        f.write(json.dumps({"it": 3, "loss": 9.0, "scales": [9.0], "lr": 1e-4}) + "\n" + '{"it": 4, "lo')
+    assert CliRunner().invoke(cli, [*args, "--iterations", "4", "--resume"]).exit_code == 0
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["it"] for r in rows if "loss" in r] == [1, 2, 3, 4]
+    assert all(r["loss"] != 9.0 for r in rows if "loss" in r)
+
+
 def test_resume_with_set_lr_continues_at_that_rate(tmp_path):
     run = tmp_path / "run"
     common = [*SMALL, "--out", str(run), "--val-every", "2", "--checkpoint-every", "2", "--lr", "1e-3"]

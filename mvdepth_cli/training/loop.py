@@ -108,6 +108,19 @@ def _cost_samples(cfg: TrainConfig, settings: ModelSettings, n_samples: int = 32
     return torch.cat(rows)
 
 
+def _log_until(log_path: Path, iteration: int) -> list[str]:
+    """The lines of a run's log.jsonl up to and including `iteration` (a cut-off last line dropped)."""
+    kept = []
+    for line in log_path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and int(row.get("it", iteration + 1)) <= iteration:
+            kept.append(line)
+    return kept
+
+
 def _save_state(path: Path, model: MVDepthNet, opt, sched, iteration: int, best: float, settings: ModelSettings,
                 history: dict) -> None:
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -215,6 +228,10 @@ def train(cfg: TrainConfig) -> Path:
         write_text(out / "config.json", json.dumps({**asdict(cfg), "out": str(cfg.out), "data": [str(d) for d in cfg.data],
                                                      "init": str(cfg.init) if cfg.init else None, "world_size": world,
                                                      "settings": asdict(settings)}, indent=2, default=str))
+    if main_rank and cfg.resume and log_path.exists():
+        # a run stopped after its last checkpoint logged steps it will now redo: keep the log as it
+        # stood at the checkpoint, so that a resumed run's log equals an uninterrupted one's
+        write_text(log_path, "".join(line + "\n" for line in _log_until(log_path, iteration)))
     log = open(log_path, "a") if main_rank else None
     bar = tqdm(total=cfg.iterations, initial=iteration, disable=not (cfg.progress and main_rank), unit="it",
                dynamic_ncols=True)
