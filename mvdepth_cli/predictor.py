@@ -15,11 +15,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from .checkpoint import ModelSettings, load_model
-from .cost_volume import authors_sampling, cost_volume_fast, cost_volume_torch, normalize_image, planes_last_copy
+from .cost_volume import cost_volume_fast, cost_volume_torch, planes_last_copy
 from .errors import MvdepthError, MvdepthWarning
 from .hardware import PRECISIONS, resolve_precision
 from .model import fold_batchnorm
-from .geometry import baseline_m, inverse_depth_planes, is_rotation, plane_homographies, relative_pose, scale_intrinsics
+from .views import prepare_views
+from .geometry import baseline_m, inverse_depth_planes, is_rotation
 
 METHODS = ("network", "hybrid", "planesweep", "sgm")
 NETWORK_METHODS = ("network", "hybrid")  # the methods that run the network (and need weights)
@@ -259,21 +260,9 @@ class Predictor:
         return Ks, poses
 
     def views(self, rgbs: Sequence[np.ndarray], Ks: Sequence[np.ndarray], poses: Sequence[np.ndarray], w: int, h: int,
-               sampling: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Images resized to w x h and normalised as the settings say, and the (D, 3, 3) plane
-        homographies (reference pixel -> measurement pixel at that size) of each measurement image."""
-        bgr = self.settings.color_order == "bgr"
-        imgs, Ks_net = [], []
-        for img, K_i in zip(rgbs, Ks):
-            ih, iw = img.shape[:2]
-            small = img if (iw, ih) == (w, h) else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-            imgs.append(normalize_image(small, bgr=bgr, mean=self.settings.mean, std=self.settings.std))
-            Ks_net.append(scale_intrinsics(K_i, w / iw, h / ih))
-        homs = [plane_homographies(Ks_net[0], K_m, relative_pose(poses[0], T_m), self.inv_depths)
-                for K_m, T_m in zip(Ks_net[1:], poses[1:])]
-        if sampling == "authors":
-            homs = [authors_sampling(H, w, h) for H in homs]
-        return imgs, homs
+              sampling: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """`views.prepare_views` with this predictor's settings and planes at w x h."""
+        return prepare_views(self.settings, rgbs, Ks, poses, (w, h), sampling, self.inv_depths)
 
     def refine(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
                ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray], prior_inv_hw: np.ndarray,

@@ -128,3 +128,27 @@ def test_sampler_resumes_the_same_stream_and_groups_repeats():
     assert [i // 2 for i in first_epoch[:4]] == [i // 2 for i in first_epoch[4:8]]
     ranks = [take(ResumableSampler(10, seed=4, rank=r, world_size=2), 5) for r in (0, 1)]
     assert not {i for _, i in ranks[0]} & {i for _, i in ranks[1]}
+
+
+@pytest.mark.parametrize("sampling, color_order, mean, std", [("pixel", "rgb", 81.0, 35.0), ("authors", "bgr", 90.0, 40.0)])
+def test_training_cost_volume_equals_the_predictors(tmp_path, sampling, color_order, mean, std):
+    # one preparation for both (`views.prepare_views`): a model is trained on the volumes it is run on,
+    # whatever the checkpoint's sampling convention and normalisation
+    from conftest import plane_scene
+
+    from mvdepth_cli.checkpoint import ModelSettings, save_model
+    from mvdepth_cli.model import MVDepthNet
+    from mvdepth_cli.predictor import Predictor
+    from mvdepth_cli.training.data import PosedSample, SampleConfig, make_training_tensors
+
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=64, width=96)
+    settings = ModelSettings(width=0.0625, net_width_px=96, net_height_px=64, sampling=sampling,
+                             color_order=color_order, mean=mean, std=std)
+    weights = save_model(tmp_path / "w.safetensors", MVDepthNet(64, 0.0625), settings)
+    predictor = Predictor(weights=weights, method="network", threads=1)
+    ref_n, cost_dhw = predictor.cost_volume(ref, meas, K, world_T_ref, poses)
+    sample = PosedSample(ref, meas, K, [K] * len(meas), world_T_ref, poses, np.full((64, 96), 2.0, np.float32))
+    cfg = SampleConfig(width=96, height=64, color_order=color_order, mean=mean, std=std, sampling=sampling)
+    tensors = make_training_tensors(sample, cfg, rng=None)
+    np.testing.assert_allclose(tensors["ref"].numpy(), ref_n.transpose(2, 0, 1), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(tensors["cost"].float().numpy(), np.ascontiguousarray(cost_dhw), rtol=1e-3, atol=1e-3)

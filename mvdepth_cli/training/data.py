@@ -13,8 +13,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from ..cost_volume import cost_volume_fast, normalize_image
-from ..geometry import inverse_depth_planes, plane_homographies, relative_pose, scale_intrinsics
+from ..checkpoint import ModelSettings
+from ..cost_volume import IMAGE_MEAN, IMAGE_STD, cost_volume_fast
+from ..geometry import scale_intrinsics
+from ..views import prepare_views
 from .augment import AugmentConfig, geometric, photometric, scale_depth_range
 
 
@@ -60,6 +62,15 @@ class SampleConfig:
     max_depth: float = 50.0
     color_order: str = "rgb"
     augment: AugmentConfig = AugmentConfig()
+    mean: float = IMAGE_MEAN  # the model's normalisation and sampling convention (`checkpoint.ModelSettings`)
+    std: float = IMAGE_STD
+    sampling: str = "pixel"
+
+    def settings(self) -> ModelSettings:
+        """The model settings these samples are made for (what `views.prepare_views` reads)."""
+        return ModelSettings(n_planes=self.n_planes, min_depth=self.min_depth, max_depth=self.max_depth,
+                             net_width_px=self.width, net_height_px=self.height, color_order=self.color_order,
+                             mean=self.mean, std=self.std, sampling=self.sampling)
 
 
 def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Generator | None) -> dict[str, torch.Tensor]:
@@ -78,12 +89,10 @@ def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Gene
     if rng is not None and aug.photometric and not s.clean:
         ref_rgb = photometric(ref_rgb, rng)
         meas_rgbs = [photometric(m, rng) for m in meas_rgbs]
-    bgr = cfg.color_order == "bgr"
-    ref_n = normalize_image(ref_rgb, bgr=bgr)
-    meas_n = [normalize_image(m, bgr=bgr) for m in meas_rgbs]
-    inv_depths = inverse_depth_planes(cfg.n_planes, cfg.min_depth, cfg.max_depth)
-    homs = [plane_homographies(s.K_ref, K_m, relative_pose(world_T_ref, T_m), inv_depths)
-            for K_m, T_m in zip(s.K_meas, world_T_meas)]
+    # the same preparation as inference (`Predictor.cost_volume`): normalisation and sampling of the settings
+    imgs, homs = prepare_views(cfg.settings(), [ref_rgb, *meas_rgbs], [s.K_ref, *s.K_meas],
+                               [world_T_ref, *world_T_meas])
+    ref_n, meas_n = imgs[0], imgs[1:]
     cost_dhw = torch.from_numpy(cost_volume_fast(ref_n, meas_n, homs))
     valid = np.isfinite(depth_m) & (depth_m > 0)
     # The planes span [min_depth, max_depth]: ground truth outside is clamped to the range (paper supp. 2).

@@ -82,7 +82,8 @@ def _worker_init(_: int) -> None:
 
 def _datasets(cfg: TrainConfig, settings: ModelSettings) -> tuple[SampleSet, SampleSet]:
     w, h = cfg.size
-    scfg = SampleConfig(w, h, cfg.planes, settings.min_depth, settings.max_depth, settings.color_order, cfg.augment)
+    scfg = SampleConfig(w, h, cfg.planes, settings.min_depth, settings.max_depth, settings.color_order, cfg.augment,
+                        settings.mean, settings.std, settings.sampling)
     if cfg.data:
         from .real import real_datasets  # noqa: PLC0415 (reads folders only when asked)
 
