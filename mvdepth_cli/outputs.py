@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +24,40 @@ class FrameOutputs:
     @property
     def paths(self) -> list[Path]:
         return [self.invdepth_exr, self.depth_png, self.preview_png]
+
+
+LOCK_NAME = ".mvdepth.lock"
+
+
+@contextlib.contextmanager
+def folder_lock(out_dir: Path) -> Iterator[None]:
+    """Hold an exclusive OS lock on `out_dir` (a lock file in it) for the block: a second run into
+    the same folder is refused at once with a one-line error. The OS releases the lock when the
+    process dies; the file is removed when the block ends. Where the OS has no `fcntl` (Windows) the
+    block runs unlocked."""
+    try:
+        import fcntl  # noqa: PLC0415
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    path = Path(out_dir) / LOCK_NAME
+    try:
+        handle = open(path, "a+")  # noqa: SIM115 - held for the block
+    except OSError as e:
+        raise file_error(out_dir, f"cannot create its lock file: {e.strerror or e}") from None
+    try:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise file_error(out_dir, "another mvdepth run is writing into this folder (it holds the folder's lock): "
+                                      "wait for it to end, or give another --out") from None
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                path.unlink()
+    finally:
+        handle.close()
 
 
 def png_range_note(depth_scale: float) -> str:

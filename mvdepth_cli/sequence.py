@@ -45,7 +45,7 @@ from .errors import MvdepthError, MvdepthWarning, file_error
 from .evaluation import align_pair
 from .geometry import baseline_m, view_angle_deg
 from .metrics import FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics
-from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, output_paths, png_range_note, write_frame_outputs
+from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, folder_lock, output_paths, png_range_note, write_frame_outputs
 from .pointcloud import POINTS_SUFFIX, PlyStream, frame_points, world_points
 from .predictor import DEFAULT_METHOD, MIN_BASELINE_M, NETWORK_METHODS, Predictor
 from .sanity import SATURATED_FRACTION, check_sequence_overlap, saturated_fractions
@@ -294,186 +294,187 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     own_predictor = predictor is None
     predictor = predictor or Predictor(weights=weights, device=device, precision=precision, method=method)
     out = ensure_out_dir(Path(out_dir))
-    if n_stale := remove_stale_temps(out):
-        say(f"removed {n_stale} temporary files left by an interrupted run in {out}")
-    t_setup = time.perf_counter()
+    with folder_lock(out):  # one run at a time writes into a folder (an OS lock: released on death)
+        if n_stale := remove_stale_temps(out):
+            say(f"removed {n_stale} temporary files left by an interrupted run in {out}")
+        t_setup = time.perf_counter()
 
-    settings = {"format": format, "intrinsics": None if intrinsics is None else Path(str(intrinsics)).name,
-                "min_angle_deg": float(min_angle), "min_baseline_m": float(min_baseline),
-                "measurements": int(measurements), "every": int(every), "depth_scale": float(depth_scale),
-                "point_cloud": bool(point_cloud),
-                "eval_depth_range_m": [MIN_DEPTH_M, MAX_DEPTH_M]}
-    model = _model_info(predictor, weights, own_predictor)
-    same_as_before = _claim_folder(out, settings, model)
-    if resume and same_as_before is False:
-        say(f"the frames in {out} come from other settings or another model: recomputing every frame")
-    resume = resume and bool(same_as_before)
-    jobs: list[Job] = []
-    for i in selected:
-        if meas_of[i]:
-            done = resume and frame_complete(out, seq.frames[i].name, point_cloud)
-            jobs.append(Job(i, tuple(meas_of[i]), done, ((i,) if point_cloud else ()) if done else (i, *meas_of[i])))
-    scored = seq.has_depth
-    first = next((j.needs[0] for j in jobs if j.needs), None)
-    if first is not None:
-        seq.load_image(first)  # conversion warnings (greyscale, 16-bit) once here, not once per frame
+        settings = {"format": format, "intrinsics": None if intrinsics is None else Path(str(intrinsics)).name,
+                    "min_angle_deg": float(min_angle), "min_baseline_m": float(min_baseline),
+                    "measurements": int(measurements), "every": int(every), "depth_scale": float(depth_scale),
+                    "point_cloud": bool(point_cloud),
+                    "eval_depth_range_m": [MIN_DEPTH_M, MAX_DEPTH_M]}
+        model = _model_info(predictor, weights, own_predictor)
+        same_as_before = _claim_folder(out, settings, model)
+        if resume and same_as_before is False:
+            say(f"the frames in {out} come from other settings or another model: recomputing every frame")
+        resume = resume and bool(same_as_before)
+        jobs: list[Job] = []
+        for i in selected:
+            if meas_of[i]:
+                done = resume and frame_complete(out, seq.frames[i].name, point_cloud)
+                jobs.append(Job(i, tuple(meas_of[i]), done, ((i,) if point_cloud else ()) if done else (i, *meas_of[i])))
+        scored = seq.has_depth
+        first = next((j.needs[0] for j in jobs if j.needs), None)
+        if first is not None:
+            seq.load_image(first)  # conversion warnings (greyscale, 16-bit) once here, not once per frame
 
-    skipped = [tuple(s.split(": ", 1)) if ": " in s else (s, "skipped by the reader") for s in seq.skipped]
-    rows_nk = np.full((len(jobs), len(FRAME_KEYS)), np.nan)
-    has_gt = np.zeros(len(jobs), dtype=bool)
-    stage_s = dict.fromkeys(STAGES, 0.0)
-    n_pred = n_resumed = n_saturated = n_submitted = 0
-    near_m, far_m = predictor.settings.min_depth, predictor.settings.max_depth
-    bar = tqdm(total=len(jobs), unit="frame", desc=seq.name, disable=not progress, file=sys.stderr)
-    loader = Prefetcher(seq, jobs, out)
-    images: dict[int, np.ndarray] = {}  # the images of frames a later job still uses
-    in_flight: deque[_InFlight] = deque()  # frames read (and predicting), settled in frame order
-    rows: StagedCsv | None = None
-    world: PlyStream | None = None
-    n_workers, threads_each = plan_workers(predictor.device, workers)
-    writer = Writer()
-    pool = FrameWorkers(n_workers, threads_each)  # from here on, `finally` restores torch's threads
-    clipped: list[str] = []  # frames whose depth PNG has pixels too far for uint16 (from the writer)
+        skipped = [tuple(s.split(": ", 1)) if ": " in s else (s, "skipped by the reader") for s in seq.skipped]
+        rows_nk = np.full((len(jobs), len(FRAME_KEYS)), np.nan)
+        has_gt = np.zeros(len(jobs), dtype=bool)
+        stage_s = dict.fromkeys(STAGES, 0.0)
+        n_pred = n_resumed = n_saturated = n_submitted = 0
+        near_m, far_m = predictor.settings.min_depth, predictor.settings.max_depth
+        bar = tqdm(total=len(jobs), unit="frame", desc=seq.name, disable=not progress, file=sys.stderr)
+        loader = Prefetcher(seq, jobs, out)
+        images: dict[int, np.ndarray] = {}  # the images of frames a later job still uses
+        in_flight: deque[_InFlight] = deque()  # frames read (and predicting), settled in frame order
+        rows: StagedCsv | None = None
+        world: PlyStream | None = None
+        n_workers, threads_each = plan_workers(predictor.device, workers)
+        writer = Writer()
+        pool = FrameWorkers(n_workers, threads_each)  # from here on, `finally` restores torch's threads
+        clipped: list[str] = []  # frames whose depth PNG has pixels too far for uint16 (from the writer)
 
-    def settle() -> None:
-        """The oldest frame in flight: hand its files to the writer, score it, write its row."""
-        nonlocal n_pred, n_resumed, n_saturated
-        f = in_flight.popleft()
-        if f.job is None:
-            rows.writerow(f.row)
-            return
-        frame = seq.frames[f.job.index]
-        if f.future is not None:
-            inv, t_ms = f.future.result()
-            stage_s["cost_volume"] += t_ms["cost_volume_ms"] / 1e3
-            stage_s["network"] += t_ms["network_ms"] / 1e3
-            writer.submit(functools.partial(_write_frame, out, frame.name, inv, f.rgb, frame.K, depth_scale,
-                                            point_cloud, clipped))
-            n_pred += 1
-        else:
-            inv = f.item.inv_depth
-            n_resumed += 1
-        n_saturated += max(saturated_fractions(inv, near_m, far_m)) > SATURATED_FRACTION
-        t3 = time.perf_counter()
-        metrics = None
-        if f.item.gt_depth is not None:
-            metrics = _score(seq, f.job.index, inv, f.item.gt_depth)
-            rows_nk[f.n] = [metrics[k] for k in FRAME_KEYS]
-            has_gt[f.n] = True
-        t4 = time.perf_counter()
-        if world is not None:
-            world.add(*world_points(inv, f.rgb, frame.K, frame.world_T_cam))
-        stage_s["metrics"] += t4 - t3
-        stage_s["points"] += time.perf_counter() - t4
-        rows.writerow(_csv_row(seq, f.job.index, list(f.job.meas), measurements, scored, metrics=metrics))
-        bar.update(1)
+        def settle() -> None:
+            """The oldest frame in flight: hand its files to the writer, score it, write its row."""
+            nonlocal n_pred, n_resumed, n_saturated
+            f = in_flight.popleft()
+            if f.job is None:
+                rows.writerow(f.row)
+                return
+            frame = seq.frames[f.job.index]
+            if f.future is not None:
+                inv, t_ms = f.future.result()
+                stage_s["cost_volume"] += t_ms["cost_volume_ms"] / 1e3
+                stage_s["network"] += t_ms["network_ms"] / 1e3
+                writer.submit(functools.partial(_write_frame, out, frame.name, inv, f.rgb, frame.K, depth_scale,
+                                                point_cloud, clipped))
+                n_pred += 1
+            else:
+                inv = f.item.inv_depth
+                n_resumed += 1
+            n_saturated += max(saturated_fractions(inv, near_m, far_m)) > SATURATED_FRACTION
+            t3 = time.perf_counter()
+            metrics = None
+            if f.item.gt_depth is not None:
+                metrics = _score(seq, f.job.index, inv, f.item.gt_depth)
+                rows_nk[f.n] = [metrics[k] for k in FRAME_KEYS]
+                has_gt[f.n] = True
+            t4 = time.perf_counter()
+            if world is not None:
+                world.add(*world_points(inv, f.rgb, frame.K, frame.world_T_cam))
+            stage_s["metrics"] += t4 - t3
+            stage_s["points"] += time.perf_counter() - t4
+            rows.writerow(_csv_row(seq, f.job.index, list(f.job.meas), measurements, scored, metrics=metrics))
+            bar.update(1)
 
-    try:
-        rows = StagedCsv(out / FRAMES_CSV, _csv_header(measurements, scored))
-        world = PlyStream(out / WORLD_PLY) if point_cloud else None
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=ConversionWarning)
-            warnings.filterwarnings("ignore", message=".*no baseline.*", category=MvdepthWarning)
-            loader.start()
-            n = 0
-            for i in selected:
-                if not meas_of[i]:
-                    why = ("no measurement frame yet" if i == 0 else
-                           "its measurement frames are where it is (no baseline)")
-                    skipped.append((seq.frames[i].name, why))
-                    in_flight.append(_InFlight(row=_csv_row(seq, i, [], measurements, scored, note=why)))
-                else:
-                    job = jobs[n]
-                    if not job.resume and max_frames is not None and n_submitted >= max_frames:
-                        while in_flight:
-                            settle()
-                        raise _Stopped
-                    t0 = time.perf_counter()
-                    item = loader.get()
-                    stage_s["wait"] += time.perf_counter() - t0
-                    stage_s["load"] += item.load_s
-                    images.update(item.images)
-                    future = None
-                    if item.inv_depth is None:
-                        frame = seq.frames[i]
-                        future = pool.submit(predictor.predict_timed, images[i], [images[m] for m in job.meas],
-                                             [frame.K] + [seq.frames[m].K for m in job.meas], frame.world_T_cam,
-                                             [seq.frames[m].world_T_cam for m in job.meas], threads_each)
-                        n_submitted += 1
-                    in_flight.append(_InFlight(n, job, item, images.get(i), future))
-                    for k in item.release:
-                        images.pop(k, None)
-                    n += 1
-                # settle what is ready; wait for the oldest prediction once every worker is busy and
-                # one more is queued (so that settling a frame here never leaves a worker idle)
-                while in_flight and (in_flight[0].ready() or
-                                     sum(f.future is not None for f in in_flight) > n_workers):
+        try:
+            rows = StagedCsv(out / FRAMES_CSV, _csv_header(measurements, scored))
+            world = PlyStream(out / WORLD_PLY) if point_cloud else None
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", category=ConversionWarning)
+                warnings.filterwarnings("ignore", message=".*no baseline.*", category=MvdepthWarning)
+                loader.start()
+                n = 0
+                for i in selected:
+                    if not meas_of[i]:
+                        why = ("no measurement frame yet" if i == 0 else
+                               "its measurement frames are where it is (no baseline)")
+                        skipped.append((seq.frames[i].name, why))
+                        in_flight.append(_InFlight(row=_csv_row(seq, i, [], measurements, scored, note=why)))
+                    else:
+                        job = jobs[n]
+                        if not job.resume and max_frames is not None and n_submitted >= max_frames:
+                            while in_flight:
+                                settle()
+                            raise _Stopped
+                        t0 = time.perf_counter()
+                        item = loader.get()
+                        stage_s["wait"] += time.perf_counter() - t0
+                        stage_s["load"] += item.load_s
+                        images.update(item.images)
+                        future = None
+                        if item.inv_depth is None:
+                            frame = seq.frames[i]
+                            future = pool.submit(predictor.predict_timed, images[i], [images[m] for m in job.meas],
+                                                 [frame.K] + [seq.frames[m].K for m in job.meas], frame.world_T_cam,
+                                                 [seq.frames[m].world_T_cam for m in job.meas], threads_each)
+                            n_submitted += 1
+                        in_flight.append(_InFlight(n, job, item, images.get(i), future))
+                        for k in item.release:
+                            images.pop(k, None)
+                        n += 1
+                    # settle what is ready; wait for the oldest prediction once every worker is busy and
+                    # one more is queued (so that settling a frame here never leaves a worker idle)
+                    while in_flight and (in_flight[0].ready() or
+                                         sum(f.future is not None for f in in_flight) > n_workers):
+                        settle()
+                while in_flight:
                     settle()
-            while in_flight:
-                settle()
-        pool.close()
-        writer.finish()  # every frame's files are on disk before frames.csv says they are
-        rows.commit()
-        if world is not None:
-            world.close()
-    except BaseException as e:
-        pool.close()
-        # the frames predicted and settled so far are whole: write them (also when something else
-        # failed, so that a rerun resumes after them), unless writing is what failed
-        write_error: BaseException | None = None
-        if writer.failed:
-            writer.abandon()
-        else:
-            try:
-                writer.finish()
-            except BaseException as err:
+            pool.close()
+            writer.finish()  # every frame's files are on disk before frames.csv says they are
+            rows.commit()
+            if world is not None:
+                world.close()
+        except BaseException as e:
+            pool.close()
+            # the frames predicted and settled so far are whole: write them (also when something else
+            # failed, so that a rerun resumes after them), unless writing is what failed
+            write_error: BaseException | None = None
+            if writer.failed:
                 writer.abandon()
-                write_error = err
-        for stage in (rows, world):
-            if stage is not None:
-                stage.discard()
-        if not isinstance(e, _Stopped):
-            raise  # the first error is the one to report
-        if write_error is not None:
-            raise write_error
-        return SequenceResult(out, seq.format, n_pred, n_resumed, skipped, None, notes=seq.notes,
-                              warnings=seq.warnings, complete=False)
-    finally:
-        pool.close()
-        loader.close()
-        bar.close()
-    if n_saturated > len(jobs) / 2:
-        warnings.warn(f"{out}: {n_saturated} of {len(jobs)} depth maps lie mostly at one end of the {near_m:g}-"
-                      f"{far_m:g} m the model resolves: the scene may be beyond that range, the poses in another "
-                      "unit than metres, or the baselines too small", MvdepthWarning, stacklevel=2)
-    stage_s["write"] = writer.busy_s
-    if n_clipped_frames := len(clipped):
-        warnings.warn(f"{out}: {n_clipped_frames} depth PNGs have pixels with depths {png_range_note(depth_scale)}, "
-                      "written as 0 (invalid); the EXRs keep them", MvdepthWarning, stacklevel=2)
+            else:
+                try:
+                    writer.finish()
+                except BaseException as err:
+                    writer.abandon()
+                    write_error = err
+            for stage in (rows, world):
+                if stage is not None:
+                    stage.discard()
+            if not isinstance(e, _Stopped):
+                raise  # the first error is the one to report
+            if write_error is not None:
+                raise write_error
+            return SequenceResult(out, seq.format, n_pred, n_resumed, skipped, None, notes=seq.notes,
+                                  warnings=seq.warnings, complete=False)
+        finally:
+            pool.close()
+            loader.close()
+            bar.close()
+        if n_saturated > len(jobs) / 2:
+            warnings.warn(f"{out}: {n_saturated} of {len(jobs)} depth maps lie mostly at one end of the {near_m:g}-"
+                          f"{far_m:g} m the model resolves: the scene may be beyond that range, the poses in another "
+                          "unit than metres, or the baselines too small", MvdepthWarning, stacklevel=2)
+        stage_s["write"] = writer.busy_s
+        if n_clipped_frames := len(clipped):
+            warnings.warn(f"{out}: {n_clipped_frames} depth PNGs have pixels with depths {png_range_note(depth_scale)}, "
+                          "written as 0 (invalid); the EXRs keep them", MvdepthWarning, stacklevel=2)
 
-    mean = mean_of_rows(rows_nk[has_gt]) if has_gt.any() else None
-    n_no_meas = sum(1 for i in selected if not meas_of[i])
-    summary = {
-        "sequence": seq.name, "layout": seq.format,
-        "counts": {"frames": len(seq) + len(seq.skipped), "without_pose": len(seq.skipped), "posed": len(seq),
-                   "selected": len(selected), "processed": len(jobs), "skipped_no_measurement_frame": n_no_meas,
-                   "measurement_frames": len(keyframes), "with_ground_truth": int(has_gt.sum())},
-        "skipped": [{"frame": f, "reason": r} for f, r in skipped],
-        "settings": settings, "model": model,
-        "metrics": mean,
-    }
-    write_text(out / SUMMARY_JSON, _dump(summary))
-    loop_s = time.perf_counter() - t_setup
-    counts = {"load": len(jobs), "wait": len(jobs), "cost_volume": n_pred, "network": n_pred, "write": n_pred,
-              "metrics": int(has_gt.sum()), "points": len(jobs) if point_cloud else 0}
-    timing = {
-        "frames_per_second": len(jobs) / loop_s if loop_s > 0 else None,
-        "predicted_per_second": n_pred / loop_s if loop_s > 0 else None,
-        "n_predicted": n_pred, "n_resumed": n_resumed, "wall_s": time.perf_counter() - t_start,
-        "setup_s": t_setup - t_start, "device": str(predictor.device), "method": predictor.method,
-        "stages_ms": {s: {"total": stage_s[s] * 1e3, "per_frame": stage_s[s] * 1e3 / counts[s] if counts[s] else None}
-                      for s in STAGES},
-    }
-    write_text(out / TIMING_JSON, _dump(timing))
-    return SequenceResult(out, seq.format, n_pred, n_resumed, skipped, mean, summary, timing, seq.notes, seq.warnings)
+        mean = mean_of_rows(rows_nk[has_gt]) if has_gt.any() else None
+        n_no_meas = sum(1 for i in selected if not meas_of[i])
+        summary = {
+            "sequence": seq.name, "layout": seq.format,
+            "counts": {"frames": len(seq) + len(seq.skipped), "without_pose": len(seq.skipped), "posed": len(seq),
+                       "selected": len(selected), "processed": len(jobs), "skipped_no_measurement_frame": n_no_meas,
+                       "measurement_frames": len(keyframes), "with_ground_truth": int(has_gt.sum())},
+            "skipped": [{"frame": f, "reason": r} for f, r in skipped],
+            "settings": settings, "model": model,
+            "metrics": mean,
+        }
+        write_text(out / SUMMARY_JSON, _dump(summary))
+        loop_s = time.perf_counter() - t_setup
+        counts = {"load": len(jobs), "wait": len(jobs), "cost_volume": n_pred, "network": n_pred, "write": n_pred,
+                  "metrics": int(has_gt.sum()), "points": len(jobs) if point_cloud else 0}
+        timing = {
+            "frames_per_second": len(jobs) / loop_s if loop_s > 0 else None,
+            "predicted_per_second": n_pred / loop_s if loop_s > 0 else None,
+            "n_predicted": n_pred, "n_resumed": n_resumed, "wall_s": time.perf_counter() - t_start,
+            "setup_s": t_setup - t_start, "device": str(predictor.device), "method": predictor.method,
+            "stages_ms": {s: {"total": stage_s[s] * 1e3, "per_frame": stage_s[s] * 1e3 / counts[s] if counts[s] else None}
+                          for s in STAGES},
+        }
+        write_text(out / TIMING_JSON, _dump(timing))
+        return SequenceResult(out, seq.format, n_pred, n_resumed, skipped, mean, summary, timing, seq.notes, seq.warnings)
 

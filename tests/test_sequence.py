@@ -23,6 +23,7 @@ from mvdepth_cli.datasets import open_sequence
 from mvdepth_cli.depth_io import read_depth_png, read_exr
 from mvdepth_cli.geometry import make_K, plane_homographies, pose_from_tq, relative_pose, rot_to_quat
 from mvdepth_cli.metrics import FRAME_KEYS, depth_metrics, mean_metrics
+from mvdepth_cli.outputs import LOCK_NAME
 from mvdepth_cli.pointcloud import PlyStream, frame_points, world_points
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.sequence import RUN_STATE, Job, Prefetcher, mean_of_rows, remove_stale_temps, run_sequence
@@ -299,6 +300,8 @@ def test_sigkill_leaves_only_complete_files_and_a_rerun_matches(weights: Path, t
     names = os.listdir(out)
     assert "frames.csv" not in names and "summary.json" not in names  # it did not get to the end
     for name in names:
+        if name == LOCK_NAME:  # the killed run's lock file: its lock died with it, the rerun removes the file
+            continue
         if name.startswith(".") and name != RUN_STATE:
             assert name.endswith(".tmp"), name  # a temporary file of the killed writer
         else:
@@ -441,3 +444,30 @@ def test_summary_names_the_default_method_and_the_precision_chosen(reference) ->
     assert model["method"] == "hybrid" and model["hybrid_window"] == "auto"
     assert model["hybrid_rule"]["clean"]["window"] > model["hybrid_rule"]["noisy"]["window"]
     assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")
+
+
+def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> None:
+    from mvdepth_cli.outputs import folder_lock
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with folder_lock(out):  # what a run in another process holds while it writes
+        _assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--method", "planesweep"),
+                               str(out), "another mvdepth run is writing into this folder")
+        assert sorted(os.listdir(out)) == [LOCK_NAME]  # the refused run wrote nothing
+    assert os.listdir(out) == []  # the lock file goes with the lock
+    # the lock is the OS's: a process that dies holding it does not block the next run
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                               "from mvdepth_cli.outputs import folder_lock; "
+                               "ctx = folder_lock(Path(sys.argv[1])); ctx.__enter__(); print('held', flush=True); "
+                               "time.sleep(60)", str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        _assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--method", "planesweep"),
+                               "another mvdepth run")
+    finally:
+        holder.kill()
+        holder.wait()
+    result = invoke("sequence", hand_folder, "--out", out, "--method", "planesweep")
+    assert result.exit_code == 0, result.output
+    assert LOCK_NAME not in os.listdir(out)
