@@ -176,19 +176,55 @@ def _model_info(predictor: Predictor, weights: str | Path | None, own_predictor:
     return info
 
 
-def _claim_folder(out: Path, settings: dict, model: dict) -> bool | None:
-    """Record in `out` which settings and model its frame files come from. Returns True when an
-    earlier run recorded the same (its frames may be resumed), False when it recorded others, None
-    when none did (files there, if any, are of unknown origin and are not resumed either)."""
+def inputs_digest(seq: Sequence) -> str:
+    """A hash of what a sequence's frames are made from: every frame's name, image file (name, size,
+    modification time), pose and K. Another image, a corrected pose file or other intrinsics change it."""
+    h = hashlib.sha256()
+    for f in seq.frames:
+        try:
+            st = f.image_path.stat()
+            stamp = f"{st.st_size}:{st.st_mtime_ns}"
+        except OSError:
+            stamp = "missing"
+        h.update(f"{f.name}\0{f.image_path.name}\0{stamp}\0".encode())
+        h.update(np.ascontiguousarray(f.world_T_cam, np.float64).tobytes())
+        h.update(np.ascontiguousarray(f.K, np.float64).tobytes())
+    return h.hexdigest()[:32]
+
+
+def _claim_folder(out: Path, settings: dict, model: dict, inputs: str,
+                  stems: list[str]) -> tuple[bool | None, str, int]:
+    """Record in `out` which settings, model and inputs its frame files come from -> (same, why, removed).
+
+    same: True when an earlier run recorded the same (its frames may be resumed), False when it
+    recorded others, None when none did. Unless True, the frame files of `stems` already there are
+    deleted before the new record is written (`removed` of them), so that an interrupted rerun can
+    never pass an earlier run's frames off as its own; why: what differs ("" when the same)."""
     # why a precision was chosen does not change the frames: an "auto" run resumes an "fp32" one
-    key = _dump({"settings": {k: settings[k] for k in _OUTPUT_SETTINGS},
-                 "model": {k: v for k, v in model.items() if k != "precision_reason"}})
+    record = {"settings": {k: settings[k] for k in _OUTPUT_SETTINGS},
+              "model": {k: v for k, v in model.items() if k != "precision_reason"}, "inputs": inputs}
+    key = _dump(record)
     try:
         before = (out / RUN_STATE).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError):
         before = None
+    if before == key:
+        return True, "", 0
+    try:
+        old = json.loads(before) if before is not None else None
+    except ValueError:
+        old = None
+    if not isinstance(old, dict):
+        why = "no record of the run that made them"
+    else:
+        names = {"settings": "the settings", "model": "the model or method",
+                 "inputs": "the inputs (images, poses or intrinsics)"}
+        why = " and ".join(names[k] for k in names if old.get(k) != record[k]) + " changed"
+    stale = [p for stem in stems for p in (*output_paths(out, stem), out / f"{stem}{POINTS_SUFFIX}") if p.is_file()]
+    for path in stale:
+        path.unlink(missing_ok=True)
     write_text(out / RUN_STATE, key)
-    return None if before is None else before == key
+    return (None if before is None else False), why, len(stale)
 
 
 def _score(seq: Sequence, i: int, inv_depth: np.ndarray, gt_depth: np.ndarray) -> dict[str, float]:
@@ -305,9 +341,10 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                     "point_cloud": bool(point_cloud),
                     "eval_depth_range_m": [MIN_DEPTH_M, MAX_DEPTH_M]}
         model = _model_info(predictor, weights, own_predictor)
-        same_as_before = _claim_folder(out, settings, model)
-        if resume and same_as_before is False:
-            say(f"the frames in {out} come from other settings or another model: recomputing every frame")
+        same_as_before, why, n_removed = _claim_folder(out, settings, model, inputs_digest(seq),
+                                                       [seq.frames[i].name for i in selected])
+        if n_removed:
+            say(f"{out}: {why} since its {n_removed} frame files were made: removed them, recomputing every frame")
         resume = resume and bool(same_as_before)
         jobs: list[Job] = []
         for i in selected:

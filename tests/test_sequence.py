@@ -471,3 +471,29 @@ def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> 
     result = invoke("sequence", hand_folder, "--out", out, "--method", "planesweep")
     assert result.exit_code == 0, result.output
     assert LOCK_NAME not in os.listdir(out)
+
+
+def test_resume_reuses_a_frame_only_when_everything_that_made_it_is_the_same(tmp_path) -> None:
+    from mvdepth_cli.sequence import run_sequence
+
+    folder = write_dvmvs(tmp_path / "scene", hand_path())
+    out = tmp_path / "out"
+    kw = dict(method="planesweep", progress=False)
+    first = run_sequence(folder, out, **kw)
+    assert first.n_predicted > 0 and first.n_resumed == 0
+    again = run_sequence(folder, out, **kw)
+    assert again.n_predicted == 0 and again.n_resumed == first.n_predicted
+    # a corrected pose file: every frame is made again, none is passed off as done
+    poses = (folder / "poses.txt").read_text().splitlines()
+    poses[3] = " ".join(f"{float(v) + (0.01 if k == 3 else 0.0):.12g}" for k, v in enumerate(poses[3].split()))
+    (folder / "poses.txt").write_text("\n".join(poses) + "\n")
+    moved = run_sequence(folder, out, **kw)
+    assert moved.n_resumed == 0 and moved.n_predicted == first.n_predicted
+    # other settings, stopped after two frames (as by Ctrl-C), then the same again: the frames of the
+    # first settings are gone, so none of them can be resumed as the new settings'
+    stopped = run_sequence(folder, out, min_baseline=0.1, max_frames=2, **kw)
+    assert not stopped.complete
+    exrs = sorted(p.name for p in out.glob("*.invdepth.exr"))
+    assert len(exrs) == 2
+    rerun = run_sequence(folder, out, min_baseline=0.1, **kw)
+    assert rerun.n_resumed == 2 and rerun.complete
