@@ -52,6 +52,28 @@ static inline float sgm_step(const float *restrict c, const float *restrict lp, 
     return best;
 }
 
+/* The predecessor of pixel (x, y), the scan's i-th row and j-th pixel in it, on raster path `dir`
+ * (the bits of `sgm_pass`) in scan order s: its column px, row py and state row (cur or prv);
+ * returns 0 where the path enters the image here. */
+static inline int predecessor(int dir, int i, int j, int x, int y, int s, int w, int cur, int prv, int *px, int *py,
+                              int *row) {
+    int has = i > 0;
+    *px = x;
+    *py = y - s;
+    *row = prv;
+    if (dir == 0) {
+        *px = x - s;
+        *py = y;
+        *row = cur;
+        has = j > 0;
+    } else if (dir == 1) {
+        *px = x - s;
+    } else if (dir == 2) {
+        *px = x + s;
+    }
+    return has && *px >= 0 && *px < w;
+}
+
 /* The 4 paths that a raster scan can run together, in scan order s = +1 (top-left to bottom-right)
  * or s = -1 (reverse): bit 0 takes over from (y, x - s), bit 1 from (y - s, x - s), bit 2 from
  * (y - s, x + s), bit 3 from (y - s, x). Their states for the previous and current image row are
@@ -86,17 +108,8 @@ HOT static int sgm_pass(const float *cost, float *total, int h, int w, int d, in
                 for (int k = d; k < e; k++) t[k] = 0.0f; /* the stride's spare columns */
             for (int dir = 0; dir < 4; dir++) {
                 if (!(mask & (1u << dir))) continue;
-                int px = x, row = prv, has = i > 0;
-                if (dir == 0) {
-                    px = x - s;
-                    row = cur;
-                    has = j > 0;
-                } else if (dir == 1) {
-                    px = x - s;
-                } else if (dir == 2) {
-                    px = x + s;
-                }
-                has = has && px >= 0 && px < w;
+                int px, py, row;
+                const int has = predecessor(dir, i, j, x, y, s, w, cur, prv, &px, &py, &row);
                 float *o = SLOT(cur, dir, x);
                 MIN(cur, dir, x) = has ? sgm_step(c, SLOT(row, dir, px), MIN(row, dir, px), o, d, p1, p2)
                                        : sgm_step(c, NULL, 0.0f, o, d, p1, p2);
@@ -184,18 +197,8 @@ static inline __attribute__((always_inline)) int window_sgm_core(const float *co
             for (int j = 0; j < kp; j++) sum[j] = 0.0f;
             for (int dir = 0; dir < 4; dir++) {
                 if (!(mask & (1u << dir))) continue;
-                int px = x, py = y - s, row = prv, has = i > 0;
-                if (dir == 0) {
-                    px = x - s;
-                    py = y;
-                    row = cur;
-                    has = jx > 0;
-                } else if (dir == 1) {
-                    px = x - s;
-                } else if (dir == 2) {
-                    px = x + s;
-                }
-                has = has && px >= 0 && px < w;
+                int px, py, row;
+                const int has = predecessor(dir, i, jx, x, y, s, w, cur, prv, &px, &py, &row);
                 float *o = SLOT(cur, dir, x);
                 MIN(cur, dir, x) = has ? window_step(c, SLOT(row, dir, px), lo[p] - lo[(size_t)py * w + px],
                                                      MIN(row, dir, px), o, kp, p1, p2)
@@ -616,18 +619,8 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
             }
             for (int dir = 0; dir < 4; dir++) {
                 if (!(mask & (1u << dir))) continue;
-                int px = x, py = y - s, row = prv, has = i > 0;
-                if (dir == 0) {
-                    px = x - s;
-                    py = y;
-                    row = cur;
-                    has = jx > 0;
-                } else if (dir == 1) {
-                    px = x - s;
-                } else if (dir == 2) {
-                    px = x + s;
-                }
-                has = has && px >= 0 && px < w;
+                int px, py, row;
+                const int has = predecessor(dir, i, jx, x, y, s, w, cur, prv, &px, &py, &row);
                 float *o = SLOT(cur, dir, x);
                 __m256 out[2];
                 if (!has) {
@@ -850,6 +843,21 @@ static PyObject *result(int rc) {
     Py_RETURN_NONE;
 }
 
+/* The padded measurement images of a cost-volume call: a buffer each ((H + 3) x (W + 3) x 4 floats),
+ * held in bufs (got of them, to release) with their data in ptrs; 0, or -2 with the error set. */
+static int take_meas(PyObject *fast, Py_ssize_t n_meas, int h, int w, Py_buffer *bufs, const float **ptrs,
+                     Py_ssize_t *got) {
+    for (; *got < n_meas; (*got)++) {
+        if (PyObject_GetBuffer(PySequence_Fast_GET_ITEM(fast, *got), &bufs[*got], PyBUF_C_CONTIGUOUS) < 0) return -2;
+        if (check_len(&bufs[*got], (size_t)(h + 3) * (w + 3) * 4, 4, "meas")) {
+            (*got)++;
+            return -2;
+        }
+        ptrs[*got] = bufs[*got].buf;
+    }
+    return 0;
+}
+
 static PyObject *py_sgm_pass(PyObject *self, PyObject *args) {
     Py_buffer cost, total;
     int h, w, d, e, backward, accumulate;
@@ -971,18 +979,7 @@ static PyObject *py_cost_rows(PyObject *self, PyObject *args) {
         rc = -1;
         goto done;
     }
-    for (; got < n_meas; got++) {
-        if (PyObject_GetBuffer(PySequence_Fast_GET_ITEM(fast, got), &bufs[got], PyBUF_C_CONTIGUOUS) < 0) {
-            rc = -2;
-            goto done;
-        }
-        if (check_len(&bufs[got], (size_t)(h + 3) * (w + 3) * 4, 4, "meas")) {
-            got++;
-            rc = -2;
-            goto done;
-        }
-        ptrs[got] = bufs[got].buf;
-    }
+    if ((rc = take_meas(fast, n_meas, h, w, bufs, ptrs, &got)) != 0) goto done;
     Py_BEGIN_ALLOW_THREADS
     cost_rows(ref.buf, ptrs, homs.buf, (int)n_meas, n_planes, h, w, y0, y1, planes_last, out.buf, acc,
               (int *)(acc + acc_floats), acc + acc_floats + w, acc + acc_floats + 2 * w);
@@ -1074,18 +1071,7 @@ static PyObject *py_window_cost_rows(PyObject *self, PyObject *args) {
         rc = -1;
         goto done;
     }
-    for (; got < n_meas; got++) {
-        if (PyObject_GetBuffer(PySequence_Fast_GET_ITEM(fast, got), &bufs[got], PyBUF_C_CONTIGUOUS) < 0) {
-            rc = -2;
-            goto done;
-        }
-        if (check_len(&bufs[got], (size_t)(h + 3) * (w + 3) * 4, 4, "meas")) {
-            got++;
-            rc = -2;
-            goto done;
-        }
-        ptrs[got] = bufs[got].buf;
-    }
+    if ((rc = take_meas(fast, n_meas, h, w, bufs, ptrs, &got)) != 0) goto done;
     Py_BEGIN_ALLOW_THREADS
     window_cost_rows(ref.buf, ptrs, base.buf, delta.buf, step.buf, lo.buf, (int)n_meas, h, w, k, y0, y1, out.buf,
                      scratch);
