@@ -252,6 +252,12 @@ def check_pose_units(poses: Sequence[np.ndarray], source: str | Path) -> str | N
             "looks like millimetres; metres are expected (divide the translations by 1000)")
 
 
+def pose_file_has_quaternions(path: str | Path) -> bool:
+    """Whether a pose file (already read without error) holds translation + quaternion lines (7 or 8 numbers)."""
+    rows = read_rows(path)
+    return bool(rows) and len(rows[0][1]) in (7, 8)
+
+
 def check_baseline(poses: Sequence[np.ndarray], source: str | Path, min_baseline_m: float = 1e-6) -> str | None:
     """A warning when all camera centres coincide (identical poses or pure rotation), else None."""
     if len(poses) < 2:

@@ -110,3 +110,48 @@ def check_sequence_overlap(poses: Sequence[np.ndarray], K: np.ndarray, size: tup
         return None
     return (f"{source}: {poor} of {len(tested)} frames tested barely see what their measurement frame sees at any "
             "depth from 0.5 to 50 m; check that the poses are camera-to-world (not world-to-camera) and in metres")
+
+
+QUATERNION_SWAP_RATIO = 0.75  # the other order must explain the images this much better to be named
+
+
+def swap_quaternion_order(world_T_cam: np.ndarray) -> np.ndarray:
+    """The pose its file would have given had its quaternion been written qw qx qy qz where
+    qx qy qz qw was read (the translation unchanged)."""
+    from .geometry import quat_to_rot, rot_to_quat  # noqa: PLC0415
+
+    qx, qy, qz, qw = rot_to_quat(np.asarray(world_T_cam, np.float64)[:3, :3])
+    T = np.array(world_T_cam, np.float64, copy=True)
+    T[:3, :3] = quat_to_rot(np.array([qy, qz, qw, qx]))
+    return T
+
+
+def photometric_residual(ref_rgb: np.ndarray, meas_rgb: np.ndarray, K_ref: np.ndarray, K_meas: np.ndarray,
+                         world_T_ref: np.ndarray, world_T_meas: np.ndarray, size: tuple[int, int] = (160, 128)) -> float:
+    """How badly the poses explain two images: the residual of their plane-sweep cost volume at
+    `size` (`classical.hybrid_statistics`: near 0 where some plane matches every pixel, larger where
+    none does)."""
+    from .checkpoint import ModelSettings  # noqa: PLC0415
+    from .classical import hybrid_statistics  # noqa: PLC0415
+    from .cost_volume import cost_volume_fast  # noqa: PLC0415
+    from .views import prepare_views  # noqa: PLC0415
+
+    imgs, homs = prepare_views(ModelSettings(), [ref_rgb, meas_rgb], [K_ref, K_meas], [world_T_ref, world_T_meas],
+                               size)
+    return hybrid_statistics(cost_volume_fast(imgs[0], imgs[1:], homs, threads=1))[1]
+
+
+def check_quaternion_order(pairs: Sequence[tuple], source: str | Path) -> str | None:
+    """A warning when the images of (ref_rgb, meas_rgb, K_ref, K_meas, world_T_ref, world_T_meas)
+    pairs match far better with every pose's quaternion read the other way round (qw qx qy qz): the
+    median `photometric_residual` at most `QUATERNION_SWAP_RATIO` of the poses' as read."""
+    if not pairs:
+        return None
+    as_read = float(np.median([photometric_residual(*p) for p in pairs]))
+    swapped = float(np.median([photometric_residual(r, m, Kr, Km, swap_quaternion_order(Tr), swap_quaternion_order(Tm))
+                               for r, m, Kr, Km, Tr, Tm in pairs]))
+    if not swapped <= QUATERNION_SWAP_RATIO * as_read:
+        return None
+    return (f"{source}: the images match far better with the quaternions read as qw qx qy qz (residual "
+            f"{swapped:.2f} against {as_read:.2f} as read, qx qy qz qw): check the order of the pose file's "
+            "columns (tx ty tz qx qy qz qw is expected)")

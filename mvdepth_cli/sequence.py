@@ -48,7 +48,7 @@ from .metrics import FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics
 from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, folder_lock, output_paths, png_range_note, write_frame_outputs
 from .pointcloud import POINTS_SUFFIX, PlyStream, frame_points, world_points
 from .predictor import DEFAULT_METHOD, MIN_BASELINE_M, NETWORK_METHODS, Predictor
-from .sanity import SATURATED_FRACTION, check_sequence_overlap, saturated_fractions
+from .sanity import SATURATED_FRACTION, check_quaternion_order, check_sequence_overlap, saturated_fractions
 from .selection import measurement_keyframes, select_measurement_frames
 from .sequence_stream import (QUEUE_SIZE, FrameWorkers, Job, Loaded, Prefetcher, StagedCsv,  # noqa: F401 (QUEUE_SIZE)
                               Writer, plan_workers)
@@ -327,6 +327,14 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     pairs = [(i, meas_of[i][0]) for i in processed]
     if size and (message := check_sequence_overlap(seq.poses, seq.frames[0].K, size, pairs, seq.root)):
         warnings.warn(message, MvdepthWarning, stacklevel=2)
+    if seq.pose_quaternions and pairs:  # poses read from quaternions: do the images agree with their order?
+        probes = [pairs[k] for k in sorted({0, len(pairs) // 2, len(pairs) - 1})]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConversionWarning)  # said once when the frames are read
+            probe_pairs = [(seq.load_image(r), seq.load_image(m), seq.frames[r].K, seq.frames[m].K,
+                            seq.frames[r].world_T_cam, seq.frames[m].world_T_cam) for r, m in probes]
+        if message := check_quaternion_order(probe_pairs, seq.root):
+            warnings.warn(message, MvdepthWarning, stacklevel=2)
     own_predictor = predictor is None
     predictor = predictor or Predictor(weights=weights, device=device, precision=precision, method=method)
     out = ensure_out_dir(Path(out_dir))

@@ -497,3 +497,30 @@ def test_resume_reuses_a_frame_only_when_everything_that_made_it_is_the_same(tmp
     assert len(exrs) == 2
     rerun = run_sequence(folder, out, min_baseline=0.1, **kw)
     assert rerun.n_resumed == 2 and rerun.complete
+
+
+def _turning_path(n: int = 14) -> list[np.ndarray]:
+    """A camera moving right and forward while it rolls, pitches and yaws a few degrees."""
+    poses = []
+    for k in range(n):
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.deg2rad([2.0 * math.sin(k / 3), 12.0 * k / (n - 1), 1.5 * math.cos(k / 2)]))[0]
+        T[:3, 3] = [0.06 * k, 0.02 * math.sin(k), 0.03 * k]
+        poses.append(T)
+    return poses
+
+
+@pytest.mark.parametrize("order", ["xyzw", "wxyz"])
+def test_quaternions_written_w_first_are_caught_by_the_images(tmp_path, order) -> None:
+    poses = _turning_path()
+    folder = write_dvmvs(tmp_path / "scene", poses)
+    lines = []
+    for T in poses:
+        qx, qy, qz, qw = rot_to_quat(T[:3, :3])
+        q = (qx, qy, qz, qw) if order == "xyzw" else (qw, qx, qy, qz)
+        lines.append(" ".join(f"{v:.9f}" for v in (*T[:3, 3], *q)))
+    (folder / "poses.txt").write_text("\n".join(lines) + "\n")
+    result = invoke("sequence", folder, "--out", tmp_path / "out", "--method", "planesweep", "--min-baseline", "0.05")
+    assert result.exit_code == 0, result.output
+    warned = "match far better with the quaternions read as qw qx qy qz" in result.output
+    assert warned == (order == "wxyz"), result.output

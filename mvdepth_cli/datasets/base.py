@@ -43,6 +43,7 @@ class Sequence:
     skipped: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    pose_quaternions: bool = False  # the poses were read from qx qy qz qw columns (their order is checked)
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import MvdepthError, file_error
-from ..parsers import read_poses
+from ..parsers import pose_file_has_quaternions, read_poses
 from .base import Frame, Sequence, find_intrinsics, finish, list_images
 
 NAME = "dvmvs"
@@ -35,4 +35,5 @@ def read(folder: Path, intrinsics: str | Path | None = None) -> Sequence:
     missing = sum(f.depth_path is None for f in frames)
     if missing:
         notes.append(f"{missing} of {len(frames)} frames have no depth/ map")
-    return finish(Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames, notes=notes))
+    return finish(Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames, notes=notes,
+                           pose_quaternions=pose_file_has_quaternions(folder / "poses.txt")))

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import MvdepthError
-from ..parsers import read_poses
+from ..parsers import pose_file_has_quaternions, read_poses
 from .base import Frame, Sequence, find_intrinsics, finish, list_images
 
 NAME = "folder"
@@ -52,4 +52,5 @@ def read(folder: Path, intrinsics: str | Path | None = None) -> Sequence:
     frames = [Frame(name=p.stem, image_path=p, depth_path=None, world_T_cam=T, K=K.copy())
               for p, T in zip(images, poses)]
     return finish(Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames,
-                           notes=[f"poses: {poses_path.name}", source]))
+                           notes=[f"poses: {poses_path.name}", source],
+                           pose_quaternions=pose_file_has_quaternions(poses_path)))

@@ -78,5 +78,5 @@ def read(folder: Path, intrinsics: str | Path | None = None) -> Sequence:
     if skipped:
         notes.append(f"{len(skipped)} of {len(rgb)} colour frames have no pose and are skipped")
     seq = Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames,
-                   skipped=skipped, notes=notes)
+                   skipped=skipped, notes=notes, pose_quaternions=True)
     return finish(seq)
