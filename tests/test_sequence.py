@@ -473,6 +473,7 @@ def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> 
     assert LOCK_NAME not in os.listdir(out)
 
 
+@pytest.mark.filterwarnings("ignore:.*outside what a uint16 PNG holds")  # planesweep's far outliers
 def test_resume_reuses_a_frame_only_when_everything_that_made_it_is_the_same(tmp_path) -> None:
     from mvdepth_cli.sequence import run_sequence
 
