@@ -21,7 +21,8 @@ from ..predictor import DEFAULT_METHOD, METHODS
               help="Checkpoint (default: the model shipped with mvdepth).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("."), show_default=True)
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
-              help="network (MVDepthNet alone), hybrid (the network, refined at 320x256 by SGM near its estimate where the images match exactly), "
+              help="network (MVDepthNet alone), hybrid (the network, refined at 320x256 by SGM near its estimate "
+                   "where the images match exactly), "
                    "planesweep (winner-take-all) or sgm (semi-global matching).")
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,

@@ -23,7 +23,8 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Checkpoint (default: the model shipped with mvdepth).")
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
-              help="network (MVDepthNet alone), hybrid (the network, refined at 320x256 by SGM near its estimate where the images match exactly), "
+              help="network (MVDepthNet alone), hybrid (the network, refined at 320x256 by SGM near its estimate "
+                   "where the images match exactly), "
                    "planesweep (winner-take-all) or sgm (semi-global matching).")
 @click.option("--min-angle", type=click.FloatRange(0, 180), default=15.0, show_default=True,
               help="View-angle change (degrees) that makes a new measurement frame.")
