@@ -64,6 +64,22 @@ def pose_from_tq(t_xyz: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     return T
 
 
+POSE_CONVENTIONS = ("opencv", "opengl")  # camera axes: x right, y down, z forward | x right, y up, z backward
+POSE_DIRECTIONS = ("c2w", "w2c")  # camera-to-world (world_T_cam) | world-to-camera (cam_T_world)
+_OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def to_opencv_c2w(T: np.ndarray, convention: str = "opencv", direction: str = "c2w") -> np.ndarray:
+    """A pose given in `convention` axes and `direction` -> 4x4 camera-to-world in OpenCV axes (what
+    the tool uses): a world-to-camera pose is inverted, OpenGL camera axes (y up, z backward) are
+    turned into OpenCV's (y down, z forward)."""
+    if convention not in POSE_CONVENTIONS or direction not in POSE_DIRECTIONS:
+        raise ValueError(f"pose convention must be one of {POSE_CONVENTIONS} and direction one of {POSE_DIRECTIONS}")
+    T = np.asarray(T, np.float64)
+    c2w = invert_pose(T) if direction == "w2c" else T.copy()
+    return c2w @ _OPENGL_TO_OPENCV if convention == "opengl" else c2w
+
+
 def invert_pose(a_T_b: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform: a_T_b -> b_T_a."""
     R, t = a_T_b[:3, :3], a_T_b[:3, 3]

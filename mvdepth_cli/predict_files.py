@@ -13,9 +13,10 @@ import numpy as np
 from .depth_io import read_rgb
 from .errors import MvdepthError, MvdepthWarning, file_error
 from .outputs import FrameOutputs, ensure_out_dir, png_range_note, write_frame_outputs
-from .parsers import check_baseline, check_pose_units, read_intrinsics, read_poses
+from .parsers import check_baseline, check_pose_units, pose_file_has_quaternions, read_intrinsics, read_poses
 from .predictor import DEFAULT_METHOD, Predictor
-from .sanity import check_depth_range, check_overlap, check_parallax
+from .geometry import POSE_CONVENTIONS, POSE_DIRECTIONS, to_opencv_c2w
+from .sanity import check_depth_range, check_overlap, check_parallax, check_pose_reading
 
 MIN_IMAGE_PX = 8  # smaller images hold too few pixels for a cost volume to tell depths apart
 
@@ -27,8 +28,10 @@ class PredictResult:
     timings: dict[str, float]
 
 
-def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequence[str]):
-    """Read and check everything before any output is written -> (images, Ks, poses)."""
+def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequence[str],
+                pose_convention: str = "opencv", pose_direction: str = "c2w"):
+    """Read and check everything before any output is written -> (paths, images, Ks, poses as
+    camera-to-world in OpenCV axes, poses as read)."""
     paths = [Path(ref), *[Path(m) for m in meas]]
     images = [read_rgb(p) for p in paths]
     for p, img in zip(paths, images):
@@ -52,28 +55,38 @@ def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequen
         if (spec, img.shape) not in read:
             read[spec, img.shape] = read_intrinsics(spec, image_size=(img.shape[1], img.shape[0]))
     Ks = [read[spec, img.shape] for spec, img in zip(specs, images)]
-    world_T_cams = read_poses(poses, paths)
+    raw_poses = read_poses(poses, paths)
+    world_T_cams = [to_opencv_c2w(T, pose_convention, pose_direction) for T in raw_poses]  # before anything else
     for message in (check_pose_units(world_T_cams, poses), check_baseline(world_T_cams, poses)):
         if message:
             warnings.warn(message, MvdepthWarning, stacklevel=2)
-    return paths, images, Ks, world_T_cams
+    return paths, images, Ks, world_T_cams, raw_poses
 
 
 def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequence[str], out_dir: Path = Path("."),
                   weights: Path | None = None, device: str = "cpu", precision: str = "fp32", method: str = DEFAULT_METHOD,
-                  depth_scale: float = 5000.0, predictor: Predictor | None = None) -> PredictResult:
-    """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png in out_dir."""
+                  depth_scale: float = 5000.0, predictor: Predictor | None = None, pose_convention: str = "opencv",
+                  pose_direction: str = "c2w") -> PredictResult:
+    """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png in out_dir.
+    pose_convention / pose_direction: how the pose file holds its poses (`geometry.to_opencv_c2w`)."""
     if not meas:
         raise MvdepthError("give at least one measurement image after the reference image")
+    if pose_convention not in POSE_CONVENTIONS or pose_direction not in POSE_DIRECTIONS:
+        raise MvdepthError(f"pose convention must be one of {', '.join(POSE_CONVENTIONS)} and direction one of "
+                           f"{', '.join(POSE_DIRECTIONS)}")
     if not (math.isfinite(depth_scale) and depth_scale > 0):
         raise MvdepthError(f"--depth-scale {depth_scale} must be a positive finite number of PNG units per metre")
-    paths, images, Ks, world_T_cams = load_inputs(ref, meas, poses, intrinsics)
+    paths, images, Ks, world_T_cams, raw_poses = load_inputs(ref, meas, poses, intrinsics, pose_convention,
+                                                             pose_direction)
     predictor = predictor or Predictor(weights=weights, device=device, precision=precision, method=method)
     s = predictor.settings
     sizes = [(img.shape[1], img.shape[0]) for img in images]
     fx_net = float(Ks[0][0, 0]) * predictor.net_width / sizes[0][0]
     for message in (check_parallax(world_T_cams[0], world_T_cams[1:], fx_net, s.min_depth, s.max_depth, poses),
-                    check_overlap(world_T_cams[0], world_T_cams[1:], Ks, sizes, [p.name for p in paths], poses)):
+                    check_overlap(world_T_cams[0], world_T_cams[1:], Ks, sizes, [p.name for p in paths], poses),
+                    check_pose_reading([(images[0], img, Ks[0], K) for img, K in zip(images[1:], Ks[1:])],
+                                       [(raw_poses[0], T) for T in raw_poses[1:]], pose_convention, pose_direction,
+                                       poses, quaternions=pose_file_has_quaternions(poses))):
         if message:
             warnings.warn(message, MvdepthWarning, stacklevel=2)
     with warnings.catch_warnings():

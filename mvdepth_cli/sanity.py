@@ -112,7 +112,11 @@ def check_sequence_overlap(poses: Sequence[np.ndarray], K: np.ndarray, size: tup
             "depth from 0.5 to 50 m; check that the poses are camera-to-world (not world-to-camera) and in metres")
 
 
-QUATERNION_SWAP_RATIO = 0.75  # the other order must explain the images this much better to be named
+# another reading of the poses is named only where the poses as given explain the images poorly (their
+# residual at least POOR_RESIDUAL) and the other reading at least twice as well: real sequences with
+# correct poses and small or mostly rotational motion can match a wrong reading nearly as well
+POOR_RESIDUAL = 0.2
+BETTER_RATIO = 0.5
 
 
 def swap_quaternion_order(world_T_cam: np.ndarray) -> np.ndarray:
@@ -141,17 +145,60 @@ def photometric_residual(ref_rgb: np.ndarray, meas_rgb: np.ndarray, K_ref: np.nd
     return hybrid_statistics(cost_volume_fast(imgs[0], imgs[1:], homs, threads=1))[1]
 
 
-def check_quaternion_order(pairs: Sequence[tuple], source: str | Path) -> str | None:
-    """A warning when the images of (ref_rgb, meas_rgb, K_ref, K_meas, world_T_ref, world_T_meas)
-    pairs match far better with every pose's quaternion read the other way round (qw qx qy qz): the
-    median `photometric_residual` at most `QUATERNION_SWAP_RATIO` of the poses' as read."""
-    if not pairs:
+def better_poses(views: Sequence[tuple], used: Sequence[tuple], alternatives: dict[str, Sequence[tuple]],
+                 ratio: float = BETTER_RATIO, poor: float = POOR_RESIDUAL) -> tuple[str, float, float] | None:
+    """Which reading of the poses explains the images best, where it is not the one used:
+    views (ref_rgb, meas_rgb, K_ref, K_meas) of frame pairs, their poses as used (world_T_ref,
+    world_T_meas) and under each alternative reading (name -> the same pairs) -> (name, its median
+    `photometric_residual`, the used poses'), or None unless the used poses' is at least `poor` and
+    an alternative's at most `ratio` x it."""
+    if not views:
         return None
-    as_read = float(np.median([photometric_residual(*p) for p in pairs]))
-    swapped = float(np.median([photometric_residual(r, m, Kr, Km, swap_quaternion_order(Tr), swap_quaternion_order(Tm))
-                               for r, m, Kr, Km, Tr, Tm in pairs]))
-    if not swapped <= QUATERNION_SWAP_RATIO * as_read:
+
+    def median_residual(pose_pairs: Sequence[tuple]) -> float:
+        return float(np.median([photometric_residual(r, m, Kr, Km, Tr, Tm)
+                                for (r, m, Kr, Km), (Tr, Tm) in zip(views, pose_pairs)]))
+
+    as_used = median_residual(used)
+    if not as_used >= poor:
         return None
-    return (f"{source}: the images match far better with the quaternions read as qw qx qy qz (residual "
-            f"{swapped:.2f} against {as_read:.2f} as read, qx qy qz qw): check the order of the pose file's "
-            "columns (tx ty tz qx qy qz qw is expected)")
+    best = None
+    for name, pose_pairs in alternatives.items():
+        residual = median_residual(pose_pairs)
+        if residual <= ratio * as_used and (best is None or residual < best[1]):
+            best = (name, residual, as_used)
+    return best
+
+
+def check_pose_reading(views: Sequence[tuple], raw_pairs: Sequence[tuple], convention: str, direction: str,
+                       source: str | Path, quaternions: bool = False) -> str | None:
+    """A warning naming what would fix the poses when the images of the frame pairs `views`
+    (ref_rgb, meas_rgb, K_ref, K_meas) match far better (`better_poses`) with the raw poses
+    `raw_pairs` (world_T_ref, world_T_meas as read) taken in the other direction (w2c / c2w), the
+    other camera axes (OpenGL / OpenCV), both, or, for a file of quaternions (`quaternions`), with
+    those written w first, than as given (`geometry.to_opencv_c2w`)."""
+    from .geometry import POSE_CONVENTIONS, POSE_DIRECTIONS, to_opencv_c2w  # noqa: PLC0415
+
+    def read(conv: str, dirn: str, swap: bool = False) -> list[tuple]:
+        fix = swap_quaternion_order if swap else (lambda T: T)
+        return [(to_opencv_c2w(fix(Tr), conv, dirn), to_opencv_c2w(fix(Tm), conv, dirn)) for Tr, Tm in raw_pairs]
+
+    other_direction = next(d for d in POSE_DIRECTIONS if d != direction)
+    other_convention = next(c for c in POSE_CONVENTIONS if c != convention)
+    readings = {f"--pose-direction {other_direction}": read(convention, other_direction),
+                f"--pose-convention {other_convention}": read(other_convention, direction),
+                f"--pose-direction {other_direction} --pose-convention {other_convention}":
+                    read(other_convention, other_direction)}
+    if quaternions:
+        readings["qw qx qy qz"] = read(convention, direction, swap=True)
+    found = better_poses(views, read(convention, direction), readings)
+    if found is None:
+        return None
+    name, better, as_given = found
+    if name == "qw qx qy qz":
+        return (f"{source}: the images match far better with the quaternions read as qw qx qy qz (residual "
+                f"{better:.2f} against {as_given:.2f} as read, qx qy qz qw): check the order of the pose file's "
+                "columns (tx ty tz qx qy qz qw is expected)")
+    return (f"{source}: the images match far better with the poses read as if {name} were given (residual "
+            f"{better:.2f} against {as_given:.2f} as given: {direction}, {convention} camera axes); give {name} "
+            "if that is what the file holds")

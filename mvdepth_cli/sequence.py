@@ -43,12 +43,12 @@ from .datasets import Sequence, open_sequence
 from .depth_io import ConversionWarning, inverse_to_depth, write_ply, write_text
 from .errors import MvdepthError, MvdepthWarning, file_error
 from .evaluation import align_pair
-from .geometry import baseline_m, view_angle_deg
+from .geometry import POSE_CONVENTIONS, POSE_DIRECTIONS, baseline_m, to_opencv_c2w, view_angle_deg
 from .metrics import FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics
 from .outputs import OUTPUT_SUFFIXES, ensure_out_dir, folder_lock, output_paths, png_range_note, write_frame_outputs
 from .pointcloud import POINTS_SUFFIX, PlyStream, frame_points, world_points
 from .predictor import DEFAULT_METHOD, MIN_BASELINE_M, NETWORK_METHODS, Predictor
-from .sanity import SATURATED_FRACTION, check_quaternion_order, check_sequence_overlap, saturated_fractions
+from .sanity import SATURATED_FRACTION, check_pose_reading, check_sequence_overlap, saturated_fractions
 from .selection import measurement_keyframes, select_measurement_frames
 from .sequence_stream import (QUEUE_SIZE, FrameWorkers, Job, Loaded, Prefetcher, StagedCsv,  # noqa: F401 (QUEUE_SIZE)
                               Writer, plan_workers)
@@ -297,7 +297,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                  min_baseline: float = 0.3, measurements: int = 2, every: int = 1, device: str = "cpu",
                  precision: str = "fp32", resume: bool = True, point_cloud: bool = False, depth_scale: float = 5000.0,
                  progress: bool = True, predictor: Predictor | None = None, max_frames: int | None = None,
-                 log: Callable[[str], None] | None = None, workers: int | None = None) -> SequenceResult:
+                 log: Callable[[str], None] | None = None, workers: int | None = None,
+                 pose_convention: str = "opencv", pose_direction: str = "c2w") -> SequenceResult:
     """Depth maps of a posed sequence folder into `out_dir` (see the module docstring).
 
     Measurement frames follow the paper: frame 0, then each frame whose view angle (deg) or baseline
@@ -312,7 +313,13 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     t_start = time.perf_counter()
     _check_settings(min_angle, min_baseline, measurements, every, depth_scale)
     say = log or (lambda _msg: None)
+    if pose_convention not in POSE_CONVENTIONS or pose_direction not in POSE_DIRECTIONS:
+        raise MvdepthError(f"pose convention must be one of {', '.join(POSE_CONVENTIONS)} and direction one of "
+                           f"{', '.join(POSE_DIRECTIONS)}")
     seq = open_sequence(folder, format, intrinsics)
+    raw_poses = [f.world_T_cam for f in seq.frames]
+    for f in seq.frames:  # how the folder holds its poses, before anything else
+        f.world_T_cam = to_opencv_c2w(f.world_T_cam, pose_convention, pose_direction)
     for note in seq.notes:
         say(note)
     for message in seq.warnings:
@@ -327,13 +334,13 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     pairs = [(i, meas_of[i][0]) for i in processed]
     if size and (message := check_sequence_overlap(seq.poses, seq.frames[0].K, size, pairs, seq.root)):
         warnings.warn(message, MvdepthWarning, stacklevel=2)
-    if seq.pose_quaternions and pairs:  # poses read from quaternions: do the images agree with their order?
+    if pairs:  # do the images agree with the poses as given, or with another reading of them?
         probes = [pairs[k] for k in sorted({0, len(pairs) // 2, len(pairs) - 1})]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConversionWarning)  # said once when the frames are read
-            probe_pairs = [(seq.load_image(r), seq.load_image(m), seq.frames[r].K, seq.frames[m].K,
-                            seq.frames[r].world_T_cam, seq.frames[m].world_T_cam) for r, m in probes]
-        if message := check_quaternion_order(probe_pairs, seq.root):
+            views = [(seq.load_image(r), seq.load_image(m), seq.frames[r].K, seq.frames[m].K) for r, m in probes]
+        if message := check_pose_reading(views, [(raw_poses[r], raw_poses[m]) for r, m in probes], pose_convention,
+                                         pose_direction, seq.root, quaternions=seq.pose_quaternions):
             warnings.warn(message, MvdepthWarning, stacklevel=2)
     own_predictor = predictor is None
     predictor = predictor or Predictor(weights=weights, device=device, precision=precision, method=method)

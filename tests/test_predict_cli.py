@@ -178,3 +178,36 @@ def test_version_says_whether_the_compiled_kernels_run(monkeypatch):
     monkeypatch.setenv("MVDEPTH_NATIVE", "0")
     with native.using(False):
         assert native.status() == "off (MVDEPTH_NATIVE=0)" and native.kernels() is None
+
+
+def _rewrite_poses(paths, transform):
+    """The scene's pose file with every pose passed through `transform` (another convention's file)."""
+    from mvdepth_cli.parsers import read_poses
+
+    poses = read_poses(paths["poses"])
+    paths["poses"].write_text("\n".join(" ".join(f"{v:.12f}" for v in transform(T).flatten()) for T in poses) + "\n")
+
+
+@pytest.mark.parametrize("convention, direction", [("opencv", "w2c"), ("opengl", "c2w"), ("opengl", "w2c")])
+def test_pose_conventions_are_converted_and_a_wrong_one_is_named(tmp_path, convention, direction):
+    from mvdepth_cli.geometry import invert_pose
+
+    F = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes <-> OpenCV's
+    scene = plane_scene(DEPTH_M, height=96, width=128, baseline_m=0.15)
+    paths = write_scene(tmp_path / "in", scene)
+    assert _run(_args(paths, tmp_path / "cv", "--method", "planesweep")).exit_code == 0
+    expected = read_exr(tmp_path / "cv" / "ref.invdepth.exr")
+
+    def held(T):  # the OpenCV camera-to-world pose as a file of that convention holds it
+        T = T @ F if convention == "opengl" else T
+        return invert_pose(T) if direction == "w2c" else T
+
+    _rewrite_poses(paths, held)
+    given = _run(_args(paths, tmp_path / "given", "--method", "planesweep", "--pose-convention", convention,
+                       "--pose-direction", direction))
+    assert given.exit_code == 0 and "match far better" not in given.output, given.output
+    np.testing.assert_allclose(read_exr(tmp_path / "given" / "ref.invdepth.exr"), expected, rtol=1e-4, atol=1e-5)
+    if direction == "w2c":  # taken as camera-to-world, the cameras sit on the wrong side: the images say so
+        wrong = _run(_args(paths, tmp_path / "wrong", "--method", "planesweep", "--pose-convention", convention))
+        assert wrong.exit_code == 0
+        assert "match far better with the poses read as if --pose-direction w2c" in wrong.output, wrong.output

@@ -7,6 +7,7 @@ import click
 import numpy as np
 
 from ..predictor import DEFAULT_METHOD, METHODS
+from .pose_options import pose_options
 
 
 @click.command("predict")
@@ -30,8 +31,10 @@ from ..predictor import DEFAULT_METHOD, METHODS
                    "else fp32.")
 @click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=5000.0, show_default=True,
               help="Depth PNG units per metre (5000 = TUM, 1000 = millimetres).")
+@pose_options
 def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[str, ...], weights: Path | None,
-            out_dir: Path, method: str, device: str, precision: str, depth_scale: float) -> None:
+            out_dir: Path, method: str, device: str, precision: str, depth_scale: float, pose_convention: str,
+            pose_direction: str) -> None:
     """Depth map of REF from one or more MEAS images with known poses and intrinsics.
 
     Writes REF_STEM.invdepth.exr (1/m), REF_STEM.depth.png (uint16) and REF_STEM.preview.png.
@@ -41,7 +44,8 @@ def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[st
     from ..predict_files import predict_files
 
     result = predict_files(ref, list(meas), poses, list(intrinsics), out_dir, weights=weights, device=device,
-                           precision=precision, method=method, depth_scale=depth_scale)
+                           precision=precision, method=method, depth_scale=depth_scale,
+                           pose_convention=pose_convention, pose_direction=pose_direction)
     inv = result.inv_depth
     ok = inv[inv > 0]
     depth = f"median depth {1.0 / float(np.median(ok)):.2f} m" if ok.size else "no valid depth"

@@ -7,6 +7,7 @@ import click
 
 from ..datasets import FORMATS
 from ..predictor import DEFAULT_METHOD, METHODS
+from .pose_options import pose_options
 
 _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "sc-inv", ".4f"),
           ("cp", "C.P. %", ".2f"), ("rmse", "RMSE m", ".4f"), ("delta1", "delta<1.25", ".4f"))
@@ -42,13 +43,15 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="Also write S.points.ply (camera frame) and sequence.points.ply (world frame), subsampled.")
 @click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=5000.0, show_default=True,
               help="Depth PNG units per metre (5000 = TUM, 1000 = millimetres).")
+@pose_options
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Frames predicted at once [default: 2 on a CPU with 2+ cores, each with half of the threads; "
                    "1 on a GPU]. The files do not depend on it.")
 @click.option("--quiet", is_flag=True, help="No progress bar or notes.")
 def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, weights: Path | None, method: str,
             min_angle: float, min_baseline: float, measurements: int, every: int, device: str, precision: str,
-            no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None, quiet: bool) -> None:
+            no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None, quiet: bool,
+            pose_convention: str, pose_direction: str) -> None:
     """Depth maps for every frame of a posed sequence FOLDER (TUM RGB-D, 7-Scenes, DeepVideoMVS/ScanNet
     export, or images with a pose file), choosing measurement frames as the paper's system does.
 
@@ -64,7 +67,7 @@ def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, we
                           min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
                           device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
                           depth_scale=depth_scale, progress=not quiet, log=say,
-                          workers=workers)
+                          workers=workers, pose_convention=pose_convention, pose_direction=pose_direction)
     counts, timing = result.summary["counts"], result.timing
     resumed = f" ({result.n_resumed} already done)" if result.n_resumed else ""
     no_pose = f" ({counts['without_pose']} without a pose)" if counts["without_pose"] else ""
