@@ -14,7 +14,7 @@ rounding (tests compare both with a per-pixel loop).
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
 
@@ -222,20 +222,19 @@ def _native_passes(directions: Sequence[tuple[int, int]]) -> list[tuple[bool, in
     return [(bool(b), mask) for pair in passes for b, mask in enumerate(pair) if mask]
 
 
-def _sweep_native(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
-                  directions: Sequence[tuple[int, int]], workers: int) -> list[np.ndarray]:
-    """`_sweep` by the compiled kernels: arrays (H*W, E) whose sum is the aggregation, one for the
-    forward and one for the backward raster passes (so the sums are the same on 1 or 2 threads);
-    with workers >= 2 the two run at once."""
-    kernels = native.kernels()
-    d = cost_pe.shape[1] - 1
+def raster_passes(directions: Sequence[tuple[int, int]], like: np.ndarray, run_pass: Callable[..., None],
+                  workers: int) -> list[np.ndarray]:
+    """Run a compiled SGM kernel's raster passes for `directions`: `run_pass(total, backward, mask,
+    accumulate)` fills or adds to `total`. Returns arrays shaped as `like` whose sum is the
+    aggregation, one for the forward and one for the backward passes (so the sums are the same on 1
+    or 2 threads); with workers >= 2 the two run at once."""
     passes = _native_passes(directions)
     groups = [group for group in ([p for p in passes if not p[0]], [p for p in passes if p[0]]) if group]
-    totals = [np.empty_like(cost_pe) for _ in groups]
+    totals = [np.empty_like(like) for _ in groups]
 
     def run(group: list[tuple[bool, int]], total: np.ndarray) -> None:
         for k, (backward, mask) in enumerate(group):
-            kernels.sgm_pass(cost_pe, total, h, w, d, d + 1, p1, p2, backward, mask, k > 0)
+            run_pass(total, backward, mask, k > 0)
 
     calls = [partial(run, group, total) for group, total in zip(groups, totals)]
     if workers >= 2:
@@ -244,6 +243,15 @@ def _sweep_native(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
         for call in calls:
             call()
     return totals
+
+
+def _sweep_native(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
+                  directions: Sequence[tuple[int, int]], workers: int) -> list[np.ndarray]:
+    """`_sweep` by the compiled kernels: `raster_passes` of `sgm_pass` over pixel rows (H*W, E)."""
+    kernels = native.kernels()
+    d = cost_pe.shape[1] - 1
+    return raster_passes(directions, cost_pe, lambda total, backward, mask, accumulate: kernels.sgm_pass(
+        cost_pe, total, h, w, d, d + 1, p1, p2, backward, mask, accumulate), workers)
 
 
 def _native_rows(cost_dhw: np.ndarray, workers: int, spreads: bool) -> tuple[np.ndarray, np.ndarray | None]:

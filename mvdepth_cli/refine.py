@@ -20,7 +20,7 @@ from functools import partial
 import numpy as np
 
 from . import native
-from .classical import _check_penalties, _check_threads, _directions, _label_to_inv_depth, _workers
+from .classical import _check_penalties, _check_threads, _directions, _label_to_inv_depth, _workers, raster_passes
 
 
 def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: int) -> np.ndarray:
@@ -110,21 +110,9 @@ def window_sgm_aggregate(cost_hwk: np.ndarray, lo_hw: np.ndarray, p1: float, p2:
     directions = _directions(paths, directions)
     kernels = native.kernels()
     if kernels is not None and hasattr(kernels, "window_sgm_pass"):
-        from .classical import _native_passes  # noqa: PLC0415
-        passes = _native_passes(directions)
-        groups = [g for g in ([p for p in passes if not p[0]], [p for p in passes if p[0]]) if g]
-        totals = [np.empty_like(cost_hwk) for _ in groups]
-
-        def run(group: list[tuple[bool, int]], total: np.ndarray) -> None:
-            for i, (backward, mask) in enumerate(group):
-                kernels.window_sgm_pass(cost_hwk, lo_hw, total, h, w, k, float(p1), float(p2), backward, mask, i > 0)
-
-        calls = [partial(run, g, t) for g, t in zip(groups, totals)]
-        if _workers(threads) >= 2 and len(calls) > 1:
-            native.run_parallel(calls)
-        else:
-            for call in calls:
-                call()
+        totals = raster_passes(directions, cost_hwk, lambda total, backward, mask, accumulate: kernels.window_sgm_pass(
+            cost_hwk, lo_hw, total, h, w, k, float(p1), float(p2), backward, mask, accumulate),
+            min(_workers(threads), 2))
         for other in totals[1:]:
             np.add(totals[0], other, out=totals[0])
         return totals[0]
