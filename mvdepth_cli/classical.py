@@ -58,13 +58,20 @@ def winner_take_all(cost: np.ndarray, inv_depths_d: np.ndarray, axis: int = 0) -
 
 def _refine_minimum(cost: np.ndarray, i: np.ndarray, n: int, inv_depths_d: np.ndarray, axis: int) -> np.ndarray:
     """`winner_take_all`'s parabola around the cheapest plane i (kept dims) of the first n along `axis`."""
+    return _label_to_inv_depth(_refined_position(cost, i, n, axis), inv_depths_d)
+
+
+def _refined_position(cost: np.ndarray, i: np.ndarray, n: int, axis: int) -> np.ndarray:
+    """The fractional plane index (float64, `axis` dropped) of the parabola's vertex through plane i
+    (kept dims) of the first n along `axis` and its two neighbours, within +-0.5 of i; i itself at the
+    first and last plane and where the costs do not curve upwards."""
     c_lo = np.take_along_axis(cost, np.maximum(i - 1, 0), axis).astype(np.float64)
     c_mid = np.take_along_axis(cost, i, axis).astype(np.float64)
     c_hi = np.take_along_axis(cost, np.minimum(i + 1, n - 1), axis).astype(np.float64)
     curvature = c_lo - 2.0 * c_mid + c_hi
     refine = (i > 0) & (i < n - 1) & (curvature > 0)
     offset = np.where(refine, (c_lo - c_hi) / (2.0 * np.where(refine, curvature, 1.0)), 0.0)
-    return _label_to_inv_depth(np.squeeze(i + np.clip(offset, -0.5, 0.5), axis), inv_depths_d)
+    return np.squeeze(i + np.clip(offset, -0.5, 0.5), axis)
 
 
 def _label_to_inv_depth(position: np.ndarray, inv_depths_d: np.ndarray) -> np.ndarray:

@@ -210,6 +210,16 @@ def affine_homographies(homs_list_d33: Sequence[np.ndarray],
     return np.ascontiguousarray(base), np.ascontiguousarray(delta), np.ascontiguousarray(step)
 
 
+def window_costs(cost_dhw: np.ndarray, lo_hw: np.ndarray, k: int) -> np.ndarray:
+    """The (H, W, k) window costs of a full (D, H, W) volume: column j = plane lo + j."""
+    d, h, w = cost_dhw.shape
+    lo = np.asarray(lo_hw, np.intp)
+    if lo.shape != (h, w) or k < 1 or k > d or lo.min() < 0 or lo.max() + k > d:
+        raise ValueError(f"windows of {k} planes from {lo.shape} first planes do not fit a volume of shape {cost_dhw.shape}")
+    planes = lo[None] + np.arange(k)[:, None, None]
+    return np.ascontiguousarray(np.take_along_axis(cost_dhw, planes, 0).transpose(1, 2, 0), dtype=np.float32)
+
+
 def cost_volume_window(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
                        homs_list_d33: Sequence[np.ndarray], lo_hw: np.ndarray, k: int,
                        threads: int | None = None) -> np.ndarray:
@@ -229,9 +239,7 @@ def cost_volume_window(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
     kernels = native.kernels()
     affine = affine_homographies(homs_list_d33) if kernels is not None else None
     if affine is None or not hasattr(kernels, "window_cost_rows") or (h + 3) * (w + 3) * 4 >= 2**31:
-        full_dhw = cost_volume_fast(ref_hw3, meas_list_hw3, homs_list_d33, threads=threads)
-        planes = lo[None].astype(np.intp) + np.arange(k)[:, None, None]
-        return np.ascontiguousarray(np.take_along_axis(full_dhw, planes, 0).transpose(1, 2, 0))
+        return window_costs(cost_volume_fast(ref_hw3, meas_list_hw3, homs_list_d33, threads=threads), lo, k)
     ref4, padded, _ = _kernel_inputs(np.ascontiguousarray(ref_hw3, dtype=np.float32),
                                      [np.ascontiguousarray(m, dtype=np.float32) for m in meas_list_hw3], [])
     out = np.empty((h, w, k), np.float32)

@@ -4,9 +4,10 @@ planes around a prior (the network's estimate), as tSGM does coarse-to-fine.
 A pixel's window is the K = 2 window + 1 consecutive planes lo..lo+K-1 around the plane nearest
 its prior (shifted, not cut, at the ends of the plane range: `window_planes`). Window costs are
 (H, W, K) float32, column k = plane lo + k, lower = better, the volume of `cost_volume` restricted
-to the window (`window_costs`). `window_sgm_aggregate` is semi-global aggregation over them: a
-path's predecessor holds other planes, so its states are aligned plane by plane and a plane
-outside its window counts as +inf (reachable only through the P2 jump). With every pixel's window
+to the window (`cost_volume.cost_volume_window`; `cost_volume.window_costs` from a full volume).
+`window_sgm_aggregate` is semi-global aggregation over them: a path's predecessor holds other
+planes, so its states are aligned plane by plane and a plane outside its window counts as +inf
+(reachable only through the P2 jump). With every pixel's window
 spanning all planes it is `classical.sgm_aggregate`. Nothing here knows of the network.
 
 The compiled kernels (`native`) do both where they were built; the numpy code here gives the same
@@ -20,7 +21,9 @@ from functools import partial
 import numpy as np
 
 from . import native
-from .classical import _check_penalties, _check_threads, _directions, _label_to_inv_depth, _workers, raster_passes
+from .classical import (_check_penalties, _check_threads, _directions, _label_to_inv_depth, _refined_position, _workers,
+                        raster_passes)
+from .cost_volume import cost_volume_window
 
 
 def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: int) -> np.ndarray:
@@ -40,16 +43,6 @@ def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: in
     else:
         nearest = np.zeros(prior.shape, np.intp)
     return np.clip(nearest - span // 2, 0, d - 1 - span).astype(np.int32)
-
-
-def window_costs(cost_dhw: np.ndarray, lo_hw: np.ndarray, k: int) -> np.ndarray:
-    """The (H, W, k) window costs of a full (D, H, W) volume: column j = plane lo + j."""
-    d, h, w = cost_dhw.shape
-    lo = np.asarray(lo_hw, np.intp)
-    if lo.shape != (h, w) or k < 1 or k > d or lo.min() < 0 or lo.max() + k > d:
-        raise ValueError(f"windows of {k} planes from {lo.shape} first planes do not fit a volume of shape {cost_dhw.shape}")
-    planes = lo[None] + np.arange(k)[:, None, None]
-    return np.ascontiguousarray(np.take_along_axis(cost_dhw, planes, 0).transpose(1, 2, 0), dtype=np.float32)
 
 
 def _step(c_nk: np.ndarray, lo_n: np.ndarray, prev_nk: np.ndarray, prev_lo_n: np.ndarray, p1: float,
@@ -158,15 +151,7 @@ def select_in_window(total_hwk: np.ndarray, lo_hw: np.ndarray, inv_depths_d: np.
     sub = total_hwk.reshape(h * w, k)
     lo = np.asarray(lo_hw, np.int64).reshape(-1)
     best = np.argmin(sub, 1)
-    label = (lo + best).astype(np.float64)
-    if k >= 3:
-        rows = np.arange(len(best))
-        kk = np.clip(best, 1, k - 2)
-        c_lo, c_mid, c_hi = (sub[rows, kk + j].astype(np.float64) for j in (-1, 0, 1))
-        curvature = c_lo - 2.0 * c_mid + c_hi
-        refine = (best > 0) & (best < k - 1) & (curvature > 0)
-        label += np.where(refine, np.clip((c_lo - c_hi) / (2.0 * np.where(refine, curvature, 1.0)), -0.5, 0.5), 0.0)
-    out = _label_to_inv_depth(label, inv_depths_d)
+    out = _label_to_inv_depth(lo + _refined_position(sub, best[:, None], k, axis=1), inv_depths_d)
     on_edge = ((best == 0) & (lo > 0)) | ((best == k - 1) & (lo + k - 1 < d - 1))
     own = np.asarray(cost_hwk).reshape(h * w, k)
     flat = (sub.max(1) == sub.min(1)) | (own.max(1) == own.min(1))
@@ -194,8 +179,6 @@ def hybrid_refine(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs
     (`select_in_window`: the prior kept where the window says nothing, or, with a `band`, where the
     minimum is more than band x the prior away from it). Images, homographies as
     `cost_volume.cost_volume_fast`, at the prior's size (H, W)."""
-    from .cost_volume import cost_volume_window  # noqa: PLC0415
-
     prior = np.asarray(prior_inv_hw, np.float32)
     if prior.shape != tuple(ref_hw3.shape[:2]):
         raise ValueError(f"prior of shape {prior.shape} for images of {ref_hw3.shape[:2]}")

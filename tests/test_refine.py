@@ -62,7 +62,7 @@ def test_window_costs_equal_the_full_volume_in_the_window() -> None:
     full = cost_volume.cost_volume_fast(imgs[0], imgs[1:], homs, threads=1)
     lo = np.random.default_rng(1).integers(0, 64 - 7 + 1, full.shape[1:]).astype(np.int32)
     window = cost_volume.cost_volume_window(imgs[0], imgs[1:], homs, lo, 7, threads=2)
-    np.testing.assert_allclose(window, refine.window_costs(full, lo, 7), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(window, cost_volume.window_costs(full, lo, 7), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="do not fit"):
         cost_volume.cost_volume_window(imgs[0], imgs[1:], homs, lo + 1, 7)
 
@@ -82,7 +82,7 @@ def test_window_sgm_over_every_plane_equals_sgm() -> None:
     cost = np.random.default_rng(3).uniform(0.0, 3.0, (16, 9, 11)).astype(np.float32)
     lo = np.zeros((9, 11), np.int32)
     full = classical.sgm_aggregate(cost, 0.2, 1.5, threads=1).transpose(1, 2, 0)
-    window = refine.window_sgm_aggregate(refine.window_costs(cost, lo, 16), lo, 0.2, 1.5, threads=2)
+    window = refine.window_sgm_aggregate(cost_volume.window_costs(cost, lo, 16), lo, 0.2, 1.5, threads=2)
     np.testing.assert_allclose(window, full, rtol=1e-5, atol=1e-5)
 
 
