@@ -396,7 +396,7 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
     return _refine_minimum(total, i, d, inv_depths_d, axis=1).reshape(h, w)
 
 
-def hybrid_statistics(cost_dhw: np.ndarray, threads: int | None = None) -> tuple[float, float]:
+def hybrid_statistics(cost_dhw: np.ndarray) -> tuple[float, float]:
     """(spread, residual) of a cost volume over every other row and column (a quarter of the pixels:
     the medians barely move, and the per-pixel medians are the costliest step).
 
@@ -417,7 +417,7 @@ def hybrid_statistics(cost_dhw: np.ndarray, threads: int | None = None) -> tuple
     return (spread if spread > 0.0 else float(spreads.mean())), float(np.median(ratio))
 
 
-def hybrid_spread(cost_dhw: np.ndarray, threads: int | None = None) -> float:
+def hybrid_spread(cost_dhw: np.ndarray) -> float:
     """The spread of `hybrid_statistics`: `cost_spread` over a quarter of the pixels, its mean where
     the median is 0."""
-    return hybrid_statistics(cost_dhw, threads)[0]
+    return hybrid_statistics(cost_dhw)[0]

@@ -276,7 +276,7 @@ class Predictor:
         w, h = self.hybrid_size
         threads = threads or self.threads
         cost = cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
-        spread, residual = classical.hybrid_statistics(cost, threads)
+        spread, residual = classical.hybrid_statistics(cost)
         window, p2 = self.hybrid_choice(residual)
         prior = np.asarray(prior_inv_hw, np.float32)
         if prior.shape != (h, w):
