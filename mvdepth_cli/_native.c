@@ -140,9 +140,8 @@ HOT static int sgm_pass(const float *cost, float *total, int h, int w, int d, in
 /* One step over kp labels: out[j] = c[j] + min(a[j], a[j-1] + p1, a[j+1] + p1, m + p2) - m with
  * a = lp + shift (+inf outside the predecessor's window), m = min lp; returns min_j out[j].
  * lp == NULL: the path enters here, out = c. c and out: kp labels (+inf past k). */
-static inline __attribute__((always_inline)) float window_step(const float *restrict c, const float *restrict lp,
-                                                               int shift, float m, float *restrict out, int kp,
-                                                               float p1, float p2) {
+static inline float window_step(const float *restrict c, const float *restrict lp, int shift, float m,
+                                float *restrict out, int kp, float p1, float p2) {
     float best[8] = {INFINITY, INFINITY, INFINITY, INFINITY, INFINITY, INFINITY, INFINITY, INFINITY};
     if (lp == NULL) {
         for (int j = 0; j < kp; j++) out[j] = c[j];
@@ -165,12 +164,10 @@ static inline __attribute__((always_inline)) float window_step(const float *rest
 }
 
 /* `sgm_pass` over window costs (H*W, k) whose pixel p holds planes lo[p]..lo[p]+k-1; the same paths
- * (mask bits) and scan orders, total (H*W, k). kp: k rounded up to a multiple of 8 (inlined with a
- * constant kp below, so that each label loop is a fixed number of whole vectors). */
-static inline __attribute__((always_inline)) int window_sgm_core(const float *cost, const int *lo, float *total,
-                                                                 int h, int w, int k, int kp, float p1, float p2,
-                                                                 int backward, unsigned mask, int accumulate) {
-    const int pad = kp + 1, slot = kp + 2 * pad;
+ * (mask bits) and scan orders, total (H*W, k); labels padded to kp, k rounded up to a multiple of 8. */
+HOT static int window_sgm_pass(const float *cost, const int *lo, float *total, int h, int w, int k, float p1,
+                               float p2, int backward, unsigned mask, int accumulate) {
+    const int kp = (k + 7) / 8 * 8, pad = kp + 1, slot = kp + 2 * pad;
     float *state = malloc(sizeof(float) * (size_t)2 * 4 * w * slot);
     float *mins = malloc(sizeof(float) * (size_t)2 * 4 * w);
     float *c = malloc(sizeof(float) * (size_t)2 * kp);
@@ -217,24 +214,6 @@ static inline __attribute__((always_inline)) int window_sgm_core(const float *co
     free(mins);
     free(c);
     return 0;
-}
-
-#define WINDOW_SGM_FIXED(KP)                                                                                     \
-    HOT static int window_sgm_pass_##KP(const float *cost, const int *lo, float *total, int h, int w, int k,      \
-                                        float p1, float p2, int backward, unsigned mask, int accumulate) {        \
-        return window_sgm_core(cost, lo, total, h, w, k, KP, p1, p2, backward, mask, accumulate);               \
-    }
-WINDOW_SGM_FIXED(8)
-WINDOW_SGM_FIXED(16)
-WINDOW_SGM_FIXED(24)
-
-HOT static int window_sgm_pass(const float *cost, const int *lo, float *total, int h, int w, int k, float p1,
-                               float p2, int backward, unsigned mask, int accumulate) {
-    const int kp = (k + 7) / 8 * 8;
-    if (kp == 8) return window_sgm_pass_8(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
-    if (kp == 16) return window_sgm_pass_16(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
-    if (kp == 24) return window_sgm_pass_24(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);
-    return window_sgm_core(cost, lo, total, h, w, k, kp, p1, p2, backward, mask, accumulate);
 }
 
 /* Batcher's odd-even merge sort network for n (a power of 2) values: its compare-exchanges
@@ -578,7 +557,7 @@ HOT static void window_select(const float *total, const float *cost, const int *
 }
 
 #ifdef HAVE_AVX2_PATH
-/* `window_sgm_core` for kp = 8 or 16 labels (one or two AVX2 vectors), the same arithmetic in the
+/* `window_sgm_pass` for kp = 8 or 16 labels (one or two AVX2 vectors), the same arithmetic in the
  * same order: a path step is six unaligned loads of the predecessor's slot (in place, shifted by
  * its window's offset), three minima and two adds per vector, and a horizontal minimum. */
 AVX2 static inline float hmin8(__m256 v) {
