@@ -164,11 +164,9 @@ def faster_path(runs: dict[str, Callable[[], None]], repeats: int = 3, margin: f
     return fastest if best[fastest] < best[first] * (1.0 - margin) else first
 
 
-def _kernel_inputs(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
-                   homs_list_d33: Sequence[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
-    """The compiled kernels' inputs: 4-channel pixels (one SSE load per tap pair), measurement images
-    with a border of zeros (taps outside read 0 without a branch: 1 pixel before, 2 after), and the
-    homographies as one float64 (M, D, 3, 3) array."""
+def _padded_images(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The compiled kernels' images: 4-channel pixels (one SSE load per tap pair), and measurement
+    images with a border of zeros (taps outside read 0 without a branch: 1 pixel before, 2 after)."""
     h, w = ref_hw3.shape[:2]
     ref4 = np.zeros((h, w, 4), np.float32)
     ref4[..., :3] = ref_hw3
@@ -177,15 +175,15 @@ def _kernel_inputs(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
         meas4 = np.zeros((h + 3, w + 3, 4), np.float32)
         meas4[1:h + 1, 1:w + 1, :3] = meas_hw3
         padded.append(meas4)
-    homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33])) if homs_list_d33 else None
-    return ref4, padded, homs
+    return ref4, padded
 
 
 def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
                  homs_list_d33: Sequence[np.ndarray], cost: np.ndarray, planes_last: bool, workers: int) -> None:
     """Fill cost ((D, H, W), or (H, W, D) where planes_last) by the compiled kernel, rows split over workers."""
     h, w = ref_hw3.shape[:2]
-    ref4, padded, homs = _kernel_inputs(ref_hw3, meas_list_hw3, homs_list_d33)
+    ref4, padded = _padded_images(ref_hw3, meas_list_hw3)
+    homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33]))  # (M, D, 3, 3)
     n_planes = homs.shape[1]
     native.run_parallel([partial(kernels.cost_rows, ref4, padded, homs, cost, n_planes, h, w, y0, y1, planes_last)
                          for y0, y1 in native.spans(h, workers)])
@@ -240,8 +238,7 @@ def cost_volume_window(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
     affine = affine_homographies(homs_list_d33) if kernels is not None else None
     if affine is None or not hasattr(kernels, "window_cost_rows") or (h + 3) * (w + 3) * 4 >= 2**31:
         return window_costs(cost_volume_fast(ref_hw3, meas_list_hw3, homs_list_d33, threads=threads), lo, k)
-    ref4, padded, _ = _kernel_inputs(np.ascontiguousarray(ref_hw3, dtype=np.float32),
-                                     [np.ascontiguousarray(m, dtype=np.float32) for m in meas_list_hw3], [])
+    ref4, padded = _padded_images(ref_hw3, meas_list_hw3)
     out = np.empty((h, w, k), np.float32)
     workers = max(1, cv2.getNumThreads() if threads is None else int(threads))
     native.run_parallel([partial(kernels.window_cost_rows, ref4, padded, *affine, lo, out, n_planes, h, w, k, y0, y1)
