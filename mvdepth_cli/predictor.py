@@ -299,8 +299,7 @@ class Predictor:
         """The hybrid's settings as `summary.json` records them."""
         rule = {"clean": {"window": HYBRID_CLEAN[0], "p2": HYBRID_CLEAN[1]},
                 "noisy": {"window": HYBRID_NOISY[0], "p2": HYBRID_NOISY[1]},
-                "clean_below_residual": HYBRID_CLEAN_BELOW}
-        rule["band"] = self.hybrid_band
+                "clean_below_residual": HYBRID_CLEAN_BELOW, "band": self.hybrid_band}
         return {"hybrid_window": "auto" if self.hybrid_window is None else self.hybrid_window,
                 "hybrid_p2": "auto" if self.hybrid_p2 is None else self.hybrid_p2,
                 "hybrid_rule": rule, "hybrid_size_px": list(self.hybrid_size), "sgm_p1": self.sgm_p1}
