@@ -24,7 +24,6 @@ TUM_PRESETS: dict[str, tuple[float, float, float, float]] = {
     "fr3": (535.4, 539.2, 320.1, 247.6),
 }
 TUM_PRESET_SIZE = (640, 480)
-MM_STEP_UNITS = 10.0  # median camera step (units) from which poses look like millimetres
 MAX_TRANSLATION = 1e9  # |t| beyond this (m) is no camera position, whatever the unit
 MIN_FOCAL_FRACTION, MAX_FOCAL_FRACTION = 20.0, 100.0  # focal length in (size / 20, size * 100) px
 POSE_FIELDS = "7 (tx ty tz qx qy qz qw), 8 (timestamp tx ty tz qx qy qz qw), 12 (3x4) or 16 (4x4)"
@@ -235,40 +234,10 @@ def read_pose_matrix(path: str | Path, allow_nonfinite: bool = False) -> np.ndar
     return _matrix_pose(arr, path, None)
 
 
-def _centres(poses: Sequence[np.ndarray]) -> np.ndarray:
-    """(N, 3) camera centres of 4x4 camera-to-world poses."""
-    return np.asarray([np.asarray(T)[:3, 3] for T in poses], dtype=np.float64)
-
-
-def check_pose_units(poses: Sequence[np.ndarray], source: str | Path) -> str | None:
-    """A warning when consecutive camera steps look like millimetres (median >= 10 units), else None."""
-    if len(poses) < 2:
-        return None
-    with np.errstate(over="ignore", invalid="ignore"):
-        median = float(np.median(np.linalg.norm(np.diff(_centres(poses), axis=0), axis=1)))
-    if not median >= MM_STEP_UNITS:
-        return None
-    return (f"{source}: the median camera step between consecutive poses is {median:.4g} units, which "
-            "looks like millimetres; metres are expected (divide the translations by 1000)")
-
-
 def pose_file_has_quaternions(path: str | Path) -> bool:
     """Whether a pose file (already read without error) holds translation + quaternion lines (7 or 8 numbers)."""
     rows = read_rows(path)
     return bool(rows) and len(rows[0][1]) in (7, 8)
-
-
-def check_baseline(poses: Sequence[np.ndarray], source: str | Path, min_baseline_m: float = 1e-6) -> str | None:
-    """A warning when all camera centres coincide (identical poses or pure rotation), else None."""
-    if len(poses) < 2:
-        return None
-    centres = _centres(poses)
-    with np.errstate(over="ignore", invalid="ignore"):
-        spread = float(np.linalg.norm(centres - centres[0], axis=1).max())
-    if spread >= min_baseline_m:
-        return None
-    return (f"{source}: all {len(poses)} cameras are at the same position (no baseline), "
-            "so depth cannot be observed")
 
 
 def _exists(path: str | Path) -> bool:

@@ -13,10 +13,11 @@ import numpy as np
 from .depth_io import read_rgb
 from .errors import MvdepthError, MvdepthWarning, file_error
 from .outputs import FrameOutputs, ensure_out_dir, png_range_note, write_frame_outputs
-from .parsers import check_baseline, check_pose_units, pose_file_has_quaternions, read_intrinsics, read_poses
+from .parsers import pose_file_has_quaternions, read_intrinsics, read_poses
 from .predictor import DEFAULT_METHOD, Predictor
 from .geometry import POSE_CONVENTIONS, POSE_DIRECTIONS, to_opencv_c2w
-from .sanity import check_depth_range, check_overlap, check_parallax, check_pose_reading
+from .sanity import (check_baseline, check_depth_range, check_overlap, check_parallax, check_pose_reading,
+                     check_pose_units)
 
 MIN_IMAGE_PX = 8  # smaller images hold too few pixels for a cost volume to tell depths apart
 

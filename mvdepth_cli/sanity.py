@@ -1,6 +1,6 @@
 """Checks of input that is valid but likely wrong, each returning a one-line warning or None.
 
-(`parsers.check_pose_units` and `parsers.check_baseline` are the two that need only the poses.)
+- pose units and baseline (`check_pose_units`, `check_baseline`): the two that need only the poses;
 - parallax: measurement cameras so near the reference that the whole 0.5-50 m plane range moves a
   pixel only a few pixels at the network's resolution: depth cannot be told apart;
 - overlap: a measurement camera that sees almost none of the reference view at any depth of the
@@ -17,11 +17,42 @@ import numpy as np
 
 from .geometry import baseline_m, project, relative_pose, transform_points
 
+MM_STEP_UNITS = 10.0  # median camera step (units) from which poses look like millimetres
 MIN_PARALLAX_PX = 16.0  # over the whole plane range, at network resolution: 64 planes in 16 px are mush
 MIN_OVERLAP = 0.1  # fraction of the reference view a measurement camera should see at some depth
 SATURATED_FRACTION = 0.3  # share of valid pixels at one end of the plane range that is worth a warning
 _OVERLAP_DEPTHS_M = (0.5, 1.0, 2.0, 5.0, 10.0, 50.0)
 _GRID = 12  # reference pixels per side tested for overlap
+
+
+def _centres(poses: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, 3) camera centres of 4x4 camera-to-world poses."""
+    return np.asarray([np.asarray(T)[:3, 3] for T in poses], dtype=np.float64)
+
+
+def check_pose_units(poses: Sequence[np.ndarray], source: str | Path) -> str | None:
+    """A warning when consecutive camera steps look like millimetres (median >= 10 units), else None."""
+    if len(poses) < 2:
+        return None
+    with np.errstate(over="ignore", invalid="ignore"):
+        median = float(np.median(np.linalg.norm(np.diff(_centres(poses), axis=0), axis=1)))
+    if not median >= MM_STEP_UNITS:
+        return None
+    return (f"{source}: the median camera step between consecutive poses is {median:.4g} units, which "
+            "looks like millimetres; metres are expected (divide the translations by 1000)")
+
+
+def check_baseline(poses: Sequence[np.ndarray], source: str | Path, min_baseline_m: float = 1e-6) -> str | None:
+    """A warning when all camera centres coincide (identical poses or pure rotation), else None."""
+    if len(poses) < 2:
+        return None
+    centres = _centres(poses)
+    with np.errstate(over="ignore", invalid="ignore"):
+        spread = float(np.linalg.norm(centres - centres[0], axis=1).max())
+    if spread >= min_baseline_m:
+        return None
+    return (f"{source}: all {len(poses)} cameras are at the same position (no baseline), "
+            "so depth cannot be observed")
 
 
 def plane_range_parallax_px(fx_net: float, baseline: float, min_depth: float, max_depth: float) -> float:
@@ -33,7 +64,7 @@ def check_parallax(ref_T: np.ndarray, meas_Ts: Sequence[np.ndarray], fx_net: flo
                    max_depth: float, source: str | Path) -> str | None:
     """A warning when even the farthest measurement camera gives under `MIN_PARALLAX_PX` of parallax
     over the plane range (at the network's focal length `fx_net`, px); None when it is enough or when
-    every camera is at the reference's position (`parsers.check_baseline` says so)."""
+    every camera is at the reference's position (`check_baseline` says so)."""
     longest = max(baseline_m(ref_T, T) for T in meas_Ts)
     parallax = plane_range_parallax_px(fx_net, longest, min_depth, max_depth)
     if longest < 1e-6 or parallax >= MIN_PARALLAX_PX:

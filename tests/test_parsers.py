@@ -13,8 +13,6 @@ import pytest
 from mvdepth_cli.errors import MvdepthError
 from mvdepth_cli.parsers import (
     associate,
-    check_baseline,
-    check_pose_units,
     read_intrinsics,
     read_pose_matrix,
     read_poses,
@@ -197,35 +195,6 @@ def test_pose_matrix_file_over_four_lines(tmp_path: Path) -> None:
         read_pose_matrix(bad)
     with raises_at(p, None, "has 9 numbers"):
         read_pose_matrix(write(tmp_path, "1 0 0\n0 1 0\n0 0 1\n"))
-
-
-# --- pose sanity warnings ----------------------------------------------------------------------------
-
-def _path(step: float, n: int = 10) -> list[np.ndarray]:
-    poses = []
-    for k in range(n):
-        T = np.eye(4)
-        T[:3, 3] = [k * step, 0.5 * k * step, 0.0]
-        poses.append(T)
-    return poses
-
-
-def test_millimetre_looking_poses_warn_metres_do_not() -> None:
-    assert check_pose_units(_path(0.01), "p.txt") is None
-    assert check_pose_units(_path(2.0), "p.txt") is None  # large but plausible metres
-    warning = check_pose_units(_path(10.0), "p.txt")  # median step 11.2 units
-    assert warning is not None and warning.startswith("p.txt: ")
-    assert "millimetres" in warning and "metres are expected" in warning
-    assert check_pose_units(_path(0.01, n=1), "p.txt") is None
-
-
-def test_identical_positions_warn_no_baseline() -> None:
-    same = [np.eye(4) for _ in range(3)]
-    assert "no baseline" in check_baseline(same, "p.txt")
-    rotated = np.eye(4)
-    rotated[:3, :3] = ROT_Z90_T[:3, :3]
-    assert "no baseline" in check_baseline([np.eye(4), rotated], "p.txt")  # pure rotation
-    assert check_baseline(_path(0.01, n=2), "p.txt") is None
 
 
 # --- intrinsics ------------------------------------------------------------------------------------

@@ -6,8 +6,8 @@ import math
 import numpy as np
 
 from mvdepth_cli.geometry import make_K, pose_from_tq
-from mvdepth_cli.sanity import (check_depth_range, check_overlap, check_parallax, check_sequence_overlap,
-                                plane_range_parallax_px, saturated_fractions, view_overlap)
+from mvdepth_cli.sanity import (check_baseline, check_depth_range, check_overlap, check_parallax, check_pose_units,
+                                check_sequence_overlap, plane_range_parallax_px, saturated_fractions, view_overlap)
 
 K = make_K(100.0, 100.0, 49.5, 37.5)  # a 100 x 75 image
 SIZE = (100, 75)
@@ -66,3 +66,32 @@ def test_saturated_shares_and_their_warnings() -> None:
                                                                                                "is at the near end")
     assert check_depth_range(np.full((4, 4), 0.5), 0.5, 50.0, "r") is None
     assert saturated_fractions(np.zeros((3, 3)), 0.5, 50.0) == (0.0, 0.0)
+
+
+# --- pose sanity warnings ----------------------------------------------------------------------------
+
+def _path(step: float, n: int = 10) -> list[np.ndarray]:
+    poses = []
+    for k in range(n):
+        T = np.eye(4)
+        T[:3, 3] = [k * step, 0.5 * k * step, 0.0]
+        poses.append(T)
+    return poses
+
+
+def test_millimetre_looking_poses_warn_metres_do_not() -> None:
+    assert check_pose_units(_path(0.01), "p.txt") is None
+    assert check_pose_units(_path(2.0), "p.txt") is None  # large but plausible metres
+    warning = check_pose_units(_path(10.0), "p.txt")  # median step 11.2 units
+    assert warning is not None and warning.startswith("p.txt: ")
+    assert "millimetres" in warning and "metres are expected" in warning
+    assert check_pose_units(_path(0.01, n=1), "p.txt") is None
+
+
+def test_identical_positions_warn_no_baseline() -> None:
+    same = [np.eye(4) for _ in range(3)]
+    assert "no baseline" in check_baseline(same, "p.txt")
+    rotated = np.eye(4)
+    rotated[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    assert "no baseline" in check_baseline([np.eye(4), rotated], "p.txt")  # pure rotation
+    assert check_baseline(_path(0.01, n=2), "p.txt") is None

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import MvdepthError, file_error
-from ..parsers import check_baseline, check_pose_units, read_intrinsics
+from ..parsers import read_intrinsics
+from ..sanity import check_baseline, check_pose_units
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 # Outputs of `mvdepth` itself, never taken as input images.
