@@ -13,7 +13,8 @@ from mvdepth_cli.errors import MvdepthError
 from mvdepth_cli.flops import count_flops, layer_macs
 from mvdepth_cli.geometry import inverse_depth_planes, plane_homographies, relative_pose
 from mvdepth_cli.model import MVDepthNet, fold_batchnorm
-from mvdepth_cli.predictor import FusedConv2d, Predictor, fuse_activations, onednn_fusion_works
+from mvdepth_cli.inference import FusedConv2d, fuse_activations, onednn_fusion_works
+from mvdepth_cli.predictor import Predictor
 
 from conftest import plane_scene
 
