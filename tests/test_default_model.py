@@ -63,7 +63,9 @@ def test_predict_without_weights_uses_the_default_model(tmp_path, scenes: list) 
     files = write_scene(tmp_path, (s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, s.world_T_meas), stem="im0")
     out = tmp_path / "out"
     result = CliRunner().invoke(cli, ["predict", *map(str, files["images"]), "--poses", str(files["poses"]),
-                                      "--intrinsics", str(files["K"]), "--out", str(out)])
+                                      "--intrinsics", str(files["K"]), "--out", str(out), "--precision", "fp32"])
+    # fp32 as the library's default: the command's own default, auto, is bf16 on CPUs with AMX or
+    # AVX512-BF16, where the 9 and 6 decimals of the files move more pixels than the check allows
     assert result.exit_code == 0, result.output
     expected = Predictor(weights=None).predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, s.world_T_meas)
     assert Predictor(weights=None).method == "hybrid"
@@ -74,7 +76,7 @@ def test_predict_without_weights_uses_the_default_model(tmp_path, scenes: list) 
     network = tmp_path / "network"
     assert CliRunner().invoke(cli, ["predict", *map(str, files["images"]), "--poses", str(files["poses"]),
                                     "--intrinsics", str(files["K"]), "--out", str(network),
-                                    "--method", "network"]).exit_code == 0
+                                    "--method", "network", "--precision", "fp32"]).exit_code == 0
     expected = Predictor(weights=None, method="network").predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref,
                                                                  s.world_T_meas)
     np.testing.assert_allclose(read_exr(network / "im0.invdepth.exr"), expected, rtol=1e-4, atol=1e-5)
