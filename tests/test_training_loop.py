@@ -10,6 +10,7 @@ import torch
 from click.testing import CliRunner
 from safetensors.torch import load_file
 
+from conftest import assert_one_line_error
 from mvdepth_cli.cli import cli
 from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.training.data import SampleConfig, SampleSet
@@ -183,3 +184,13 @@ def test_init_from_an_unfactored_checkpoint_factors_it_and_trains(tmp_path):
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(tmp_path / "back"), "--iterations", "1",
                                  "--init", str(small / "last.safetensors")])
     assert r.exit_code != 0 and "cost_rank=8" in r.output and not (tmp_path / "back").exists()
+
+
+def test_synthetic_without_scikit_image_is_one_line_naming_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "skimage", None)  # `import skimage.data` now raises ImportError
+    monkeypatch.setitem(sys.modules, "skimage.data", None)
+    out = tmp_path / "run"
+    r = CliRunner().invoke(cli, ["train", "--synthetic", "16", "--out", str(out), "--iterations", "2",
+                                 "--workers", "2", "--width", "0.0625", "--size", "64x64"])
+    assert_one_line_error(r, "scikit-image", 'pip install "mvdepth[train]"')
+    assert not out.exists()  # refused before the run folder, and before any worker started

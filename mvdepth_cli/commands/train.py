@@ -45,9 +45,10 @@ def run_files(out: Path) -> list[Path]:
 
 def check_before_writing(data: list[Path], synthetic: int, init: Path | None, out: Path, resume: bool,
                          planes: int, width: float, cost_rank: int | None = None, overwrite: bool = False) -> None:
-    """Refuse bad inputs before the run folder is made: no data, --init weights that cannot be read
-    or do not fit the network asked for, a --resume state that cannot be read, --data folders that
-    cannot be read, have no ground-truth depth or hold a bad image or depth file (headers checked),
+    """Refuse bad inputs before the run folder is made: no data, --synthetic without scikit-image,
+    --init weights that cannot be read or do not fit the network asked for, a --resume state that
+    cannot be read, --data folders that cannot be read, have no ground-truth depth or hold a bad
+    image or depth file (headers checked),
     and a run folder that already holds a run unless it is resumed or `overwrite` is given.
     The folders' warnings (poses that look like millimetres, a static camera) are given here."""
     from ..checkpoint import load_model, read_torch_file
@@ -55,6 +56,10 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
 
     if not data and synthetic <= 0:
         raise MvdepthError("no training data: give --data FOLDER and/or --synthetic N")
+    if synthetic > 0:
+        from ..synthetic.textures import check_photos_available
+
+        check_photos_available()  # here, not in a data-loading worker
     existing = next(p for p in (out, *out.absolute().parents) if p.exists())
     if not existing.is_dir():
         raise file_error(out, f"cannot create the run folder: {existing} is not a folder")

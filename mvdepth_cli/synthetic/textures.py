@@ -7,10 +7,13 @@ distant surfaces do not alias.
 from __future__ import annotations
 
 import colorsys
+import importlib
 
 import cv2
 import numpy as np
 import torch
+
+from mvdepth_cli.errors import MvdepthError
 
 TEX_SIZE = 256
 N_LEVELS = 6  # 256 .. 8 texels
@@ -122,8 +125,22 @@ def _photo(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
     return cv2.resize(crop, (TEX_SIZE, TEX_SIZE), interpolation=cv2.INTER_AREA)
 
 
+NEEDS_SKIMAGE = ('generated scenes (--synthetic) take their photographs from scikit-image, which is not '
+                 'installed: pip install "mvdepth[train]" (or pip install scikit-image)')
+
+
+def check_photos_available() -> None:
+    """Raise `MvdepthError(NEEDS_SKIMAGE)` where scikit-image (the `train` extra) cannot be imported:
+    called before a run starts, so that no data-loading worker ends in a traceback."""
+    try:
+        importlib.import_module("skimage.data")  # training-only dependency (the `train` extra)
+    except ImportError:
+        raise MvdepthError(NEEDS_SKIMAGE) from None
+
+
 def _load_photos() -> list[np.ndarray]:
-    import skimage.data  # training-only dependency (the `train` extra)
+    check_photos_available()
+    import skimage.data  # noqa: PLC0415
 
     return [np.asarray(getattr(skimage.data, name)()) for name in PHOTO_NAMES]
 
