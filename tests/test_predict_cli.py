@@ -10,7 +10,7 @@ from mvdepth_cli.cli import cli
 from mvdepth_cli.depth_io import read_exr
 from mvdepth_cli.geometry import inverse_depth_planes
 
-from conftest import plane_scene, write_scene
+from conftest import assert_one_line_error, plane_scene, write_scene
 
 DEPTH_M = float(1.0 / inverse_depth_planes()[20])  # 1.54 m
 
@@ -22,16 +22,6 @@ def _run(args):
 def _args(paths, out, *extra):
     return ["predict", *map(str, paths["images"]), "--poses", str(paths["poses"]), "--intrinsics", str(paths["K"]),
             "--out", str(out), *extra]
-
-
-def _assert_one_line_error(result, *needles):
-    assert result.exit_code != 0
-    text = result.output.strip()
-    assert "Traceback" not in text
-    lines = [ln for ln in text.splitlines() if ln.startswith("Error")]
-    assert len(lines) == 1, text
-    for n in needles:
-        assert str(n) in lines[0], (n, lines[0])
 
 
 @pytest.fixture
@@ -84,7 +74,7 @@ def test_tiny_image_is_refused_for_its_size(scene_paths, tmp_path):
     cv2.imwrite(str(tiny), np.full((1, 1, 3), 128, np.uint8))
     paths = dict(scene_paths, images=[tiny, *scene_paths["images"][1:]])
     result = CliRunner().invoke(cli, _args(paths, tmp_path / "out", "--method", "planesweep"))
-    _assert_one_line_error(result, "tiny.png", "1x1 pixels", "too small")
+    assert_one_line_error(result, "tiny.png", "1x1 pixels", "too small")
     assert "camera-to-world" not in result.output and not (tmp_path / "out").exists()
 
 
@@ -102,7 +92,7 @@ def test_per_image_intrinsics(scene_paths, tmp_path):
     result = _run(base + ["--intrinsics", k] * 3 + ["--out", str(tmp_path / "out")])
     assert result.exit_code == 0, result.output
     wrong = CliRunner().invoke(cli, base + ["--intrinsics", k] * 2 + ["--out", str(tmp_path / "o2")])
-    _assert_one_line_error(wrong, "--intrinsics")
+    assert_one_line_error(wrong, "--intrinsics")
 
 
 def test_identical_poses_warn_unobservable(scene_paths, tmp_path):
@@ -160,7 +150,7 @@ def test_bad_input_one_line_error_and_nothing_written(scene_paths, tmp_path, kin
     out = tmp_path / "out"
     weights = scene_paths.get("weights", tiny_weights)
     result = CliRunner().invoke(cli, _args(scene_paths, out, "--weights", str(weights)))
-    _assert_one_line_error(result, named)
+    assert_one_line_error(result, named)
     assert not out.exists() or not any(out.iterdir())
 
 

@@ -23,7 +23,7 @@ from mvdepth_cli.geometry import pose_from_tq, rot_to_quat, scale_intrinsics
 from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.outputs import OUTPUT_SUFFIXES
 
-from conftest import plane_scene, write_scene
+from conftest import assert_one_line_error, plane_scene, write_scene
 
 W, H = 32, 24  # TUM test frames (the tiny model runs them at its 128x96)
 T0 = 1305031102.0
@@ -31,19 +31,6 @@ T0 = 1305031102.0
 
 def invoke(*args: object):
     return CliRunner().invoke(cli, [str(a) for a in args])
-
-
-def assert_one_line_error(result, *needles: object) -> str:
-    """Exit code non-zero, exactly one `Error:` line holding every needle, no traceback."""
-    assert result.exit_code != 0, result.output
-    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
-    text = result.output
-    assert "Traceback" not in text
-    lines = [ln for ln in text.splitlines() if ln.startswith("Error")]
-    assert len(lines) == 1, text
-    for needle in needles:
-        assert str(needle) in lines[0], (needle, lines[0])
-    return lines[0]
 
 
 def assert_nothing_in(folder: Path) -> None:
