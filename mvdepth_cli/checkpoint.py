@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pickle
 import warnings
 import zipfile
@@ -24,7 +23,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, safe_open, save_file
 
-from .depth_io import FILE_MODE
+from .atomic import atomic_path
 from .errors import MvdepthError, file_error
 from .model import MVDepthNet
 
@@ -200,13 +199,8 @@ def save_model(path: str | Path, model: MVDepthNet, settings: ModelSettings) -> 
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().float().contiguous().cpu() for k, v in model.state_dict().items()
              if not k.endswith("num_batches_tracked")}
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:  # with the usual permissions: a shipped or shared model must be readable
         save_file(state, str(tmp), metadata={SETTINGS_KEY: json.dumps(asdict(settings))})
-        os.chmod(tmp, FILE_MODE)  # safetensors creates 0600: a shipped or shared model must be readable
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

@@ -16,3 +16,8 @@ def file_error(path: str | Path, problem: str, line: int | None = None) -> Mvdep
 
 class MvdepthWarning(UserWarning):
     """Something the user should know (a conversion, a suspicious pose, an unobservable depth); the CLI prints one line."""
+
+
+def one_line(e: BaseException) -> str:
+    """An exception's text on one line (a library's messages may span several); its type when empty."""
+    return " ".join(str(e).split()) or type(e).__name__

@@ -25,7 +25,6 @@ import functools
 import hashlib
 import json
 import math
-import re
 import sys
 import time
 import warnings
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import stale_temps
 from .checkpoint import DEFAULT_WEIGHTS
 from .datasets import Sequence, open_sequence
 from .depth_io import ConversionWarning, inverse_to_depth, write_ply, write_text
@@ -58,7 +58,6 @@ RUN_STATE = ".mvdepth-sequence.json"  # the settings and model the folder's fram
 STAGES = ("load", "wait", "cost_volume", "network", "write", "metrics", "points")
 # The settings that change a frame's files: outputs of a run with other values are not resumed.
 _OUTPUT_SETTINGS = ("min_angle_deg", "min_baseline_m", "measurements", "depth_scale")
-_STALE_TMP = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}\.tmp$")  # depth_io.atomic_path's temporary names
 
 
 @dataclass
@@ -102,14 +101,10 @@ class _Stopped(BaseException):
 
 def remove_stale_temps(out_dir: Path) -> int:
     """Delete temporary files (`.NAME.XXXXXXXX.tmp`) a killed run left for outputs of ours; returns how many."""
-    ours = (*OUTPUT_SUFFIXES, POINTS_SUFFIX, FRAMES_CSV, SUMMARY_JSON, TIMING_JSON, RUN_STATE)
-    removed = 0
-    for path in Path(out_dir).iterdir():
-        m = _STALE_TMP.match(path.name)
-        if m and m["name"].endswith(ours) and path.is_file():
-            path.unlink(missing_ok=True)
-            removed += 1
-    return removed
+    stale = stale_temps(out_dir, (*OUTPUT_SUFFIXES, POINTS_SUFFIX, FRAMES_CSV, SUMMARY_JSON, TIMING_JSON, RUN_STATE))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return len(stale)
 
 
 def frame_complete(out_dir: Path, stem: str, point_cloud: bool = False) -> bool:

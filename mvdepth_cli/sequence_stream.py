@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import os
 import queue
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -21,7 +19,8 @@ import numpy as np
 import torch
 
 from .datasets import Sequence
-from .depth_io import atomic_path, read_exr
+from .atomic import StagedFile
+from .depth_io import read_exr
 from .errors import MvdepthError, file_error
 from .outputs import output_paths
 
@@ -217,35 +216,19 @@ class Writer:
 
 
 class StagedCsv:
-    """A CSV written row by row to a hidden temporary file beside `path`; `commit` renames it over
-    `path`, `discard` removes it. Write errors name `path`."""
+    """A CSV written row by row to a hidden temporary file beside `path` (`atomic.StagedFile`);
+    `commit` renames it over `path`, `discard` removes it. Write errors name `path`."""
 
     def __init__(self, path: Path, header: list[str]) -> None:
-        self.path = Path(path)
-        try:
-            fd, name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        except OSError as e:
-            raise file_error(self.path, f"cannot write: {e.strerror or e}") from None
-        self._tmp = Path(name)
-        self._file = os.fdopen(fd, "w", newline="", encoding="utf-8")
-        self._writer = csv.writer(self._file, lineterminator="\n")
+        self._staged = StagedFile(path, text=True)
+        self._writer = csv.writer(self._staged, lineterminator="\n")
         self.writerow(header)
 
     def writerow(self, row: list[str]) -> None:
-        try:
-            self._writer.writerow(row)
-        except OSError as e:
-            raise file_error(self.path, f"cannot write: {e.strerror or e}") from None
+        self._writer.writerow(row)
 
     def commit(self) -> None:
-        try:
-            self._file.close()
-        except OSError as e:
-            raise file_error(self.path, f"cannot write: {e.strerror or e}") from None
-        with atomic_path(self.path) as tmp:  # its permissions and error handling for the final rename
-            os.replace(self._tmp, tmp)
+        self._staged.commit()
 
     def discard(self) -> None:
-        with contextlib.suppress(OSError):
-            self._file.close()
-        self._tmp.unlink(missing_ok=True)
+        self._staged.discard()

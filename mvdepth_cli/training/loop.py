@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from ..atomic import atomic_path, write_text
 from ..checkpoint import ModelSettings, load_model, save_model
-from ..depth_io import write_text
 from ..errors import MvdepthError
 from ..model import MVDepthNet, factor_cost_input
 from .augment import AugmentConfig
@@ -127,9 +127,8 @@ def _save_state(path: Path, model: MVDepthNet, opt, sched, iteration: int, best:
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "iteration": iteration, "best": best, "settings": asdict(settings),
              "torch_rng": torch.get_rng_state(), "history": history}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
 
 
 @torch.no_grad()
