@@ -18,6 +18,7 @@ import io
 import json
 import math
 import sys
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,9 +28,10 @@ import numpy as np
 from tqdm import tqdm
 
 from . import depth_io
-from .errors import MvdepthError, file_error
+from .errors import MvdepthError, MvdepthWarning, file_error
 from .metrics import (FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, SUMMARY_KEYS, depth_metrics, mean_metrics,
                       valid_gt_mask)
+from .sanity import check_gt_scale
 
 PRED_SUFFIXES = {
     "auto": (".invdepth.exr", ".invdepth.npy", ".depth.exr", ".depth.npy", ".depth.png"),
@@ -46,13 +48,15 @@ _MAX_LISTED = 20  # unpaired names printed per side; EvalResult holds all
 
 @dataclass
 class FrameResult:
-    """One evaluated pair: metrics at the evaluation resolution (height, width)."""
+    """One evaluated pair: metrics at the evaluation resolution (height, width); scale_ratio: the
+    median of predicted / ground-truth depth where both are valid, at any depth (NaN: no such pixel)."""
 
     name: str
     pred_path: Path
     gt_path: Path
     shape: tuple[int, int]
     metrics: dict[str, float]
+    scale_ratio: float = float("nan")
 
 
 @dataclass
@@ -142,6 +146,15 @@ def align_pair(pred_depth: np.ndarray, gt_depth: np.ndarray, resize: str = "pred
     raise ValueError(f"unknown resize mode {resize!r}")
 
 
+def median_ratio(pred_depth: np.ndarray, gt_depth: np.ndarray) -> float:
+    """Median of pred / gt over the pixels where both are finite and positive, at any depth (so that
+    ground truth read 1000 times too large, all beyond the scored range, still gives its ratio)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        both = np.isfinite(pred_depth) & np.isfinite(gt_depth) & (pred_depth > 0) & (gt_depth > 0)
+        ratio = pred_depth[both].astype(np.float64) / gt_depth[both]
+    return float(np.median(ratio)) if ratio.size else float("nan")
+
+
 def _inverse(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
     inv = np.full(depth.shape, np.nan, dtype=np.float64)
     inv[valid] = 1.0 / depth[valid]
@@ -211,11 +224,18 @@ def evaluate_paths(pred: str | Path, gt: str | Path, *, gt_scale: float = 5000.0
     try:
         frames = _evaluate_pairs(matching, pred_kind, gt_scale, pred_scale, min_depth, max_depth, resize,
                                  allow_aspect_change, gt_invalid, maps_dir, written, progress)
+        ratios = [f.scale_ratio for f in frames if math.isfinite(f.scale_ratio)]
+        png = all(f.gt_path.suffix.lower() == ".png" for f in frames)
+        scale_warning = check_gt_scale(float(np.median(ratios)) if ratios else math.nan, gt_scale, gt, png)
         if frames and not any(f.metrics["n_pixels"] for f in frames):
             n_gt = sum(1 for f in frames if f.metrics["density"] == f.metrics["density"])  # not NaN
             why = ("no prediction is valid where the ground truth is" if n_gt else
                    f"no ground-truth pixel lies within {min_depth:g}-{max_depth:g} m (check --gt-scale)")
-            raise MvdepthError(f"{gt}: no pixel could be scored in any of the {len(frames)} frames: {why}")
+            hint = scale_warning.split(": ", 1)[1] if scale_warning else ""
+            raise MvdepthError(f"{gt}: no pixel could be scored in any of the {len(frames)} frames: {why}"
+                               + (f"; {hint}" if hint else ""))
+        if scale_warning:
+            warnings.warn(scale_warning, MvdepthWarning, stacklevel=2)
     except BaseException:  # a bad file part-way: leave no error maps of a run that gave no result
         for path in written:
             path.unlink(missing_ok=True)
@@ -242,7 +262,7 @@ def _evaluate_pairs(matching: Matching, pred_kind: str, gt_scale: float, pred_sc
         pred_depth, gt_depth = align_pair(pred_depth, gt_depth, resize, allow_aspect_change,
                                           str(pred_path), str(gt_path))
         metrics = depth_metrics(pred_depth, gt_depth, min_depth=min_depth, max_depth=max_depth)
-        frames.append(FrameResult(key, pred_path, gt_path, gt_depth.shape, metrics))
+        frames.append(FrameResult(key, pred_path, gt_path, gt_depth.shape, metrics, median_ratio(pred_depth, gt_depth)))
         if maps_dir is not None:
             figure = error_map_figure(pred_depth, gt_depth, valid_gt_mask(gt_depth, min_depth, max_depth))
             depth_io.write_png_rgb(maps_dir / f"{key}.error.png", figure)

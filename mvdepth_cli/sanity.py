@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -233,3 +234,28 @@ def check_pose_reading(views: Sequence[tuple], raw_pairs: Sequence[tuple], conve
     return (f"{source}: the images match far better with the poses read as if {name} were given (residual "
             f"{better:.2f} against {as_given:.2f} as given: {direction}, {convention} camera axes); give {name} "
             "if that is what the file holds")
+
+
+# ground truth read at the wrong scale: prediction / ground truth near one of these factors, each the
+# mistake it comes from (PNG codes per metre: TUM 5000, millimetres 1000)
+GT_SCALE_FACTORS = (5.0, 1000.0 / 5000.0, 1.0 / 1000.0, 1000.0)
+GT_SCALE_NEAR = 1.5  # "near" a factor: within this ratio of it
+
+
+def check_gt_scale(median_ratio: float, gt_scale: float, source: str | Path, png: bool = True) -> str | None:
+    """A warning naming --gt-scale when the median ratio of predicted to ground-truth depth is near
+    5, 1/5, 1/1000 or 1000 (`GT_SCALE_FACTORS`): the ground truth read with the wrong PNG scale
+    (TUM's 5000 for millimetres, or the reverse) or in another unit. png: the ground truth is PNG
+    (so `--gt-scale` applies), else EXR / npy."""
+    if not (math.isfinite(median_ratio) and median_ratio > 0):
+        return None
+    factor = next((f for f in GT_SCALE_FACTORS if abs(math.log(median_ratio / f)) < math.log(GT_SCALE_NEAR)), None)
+    if factor is None:
+        return None
+    said = (f"the predictions are {median_ratio:.3g} times the ground truth (median ratio), so the ground truth's "
+            "scale looks wrong")
+    if png:
+        return (f"{source}: {said}: --gt-scale {gt_scale / factor:g} would fit it (--gt-scale is {gt_scale:g}; PNG "
+                "codes per metre: 5000 TUM, 1000 7-Scenes, ScanNet, DeepVideoMVS)")
+    return (f"{source}: {said}: it may be in another unit than metres (--gt-scale applies to PNG ground truth "
+            f"only; an EXR or .npy one is read as metres: divide it by {1 / factor:g})")

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from mvdepth_cli import depth_io
 from mvdepth_cli.cli import cli
-from mvdepth_cli.errors import MvdepthError
+from mvdepth_cli.errors import MvdepthError, MvdepthWarning
 from mvdepth_cli.evaluation import evaluate_paths, match_files
 from mvdepth_cli.metrics import SUMMARY_KEYS
 
@@ -59,7 +59,8 @@ def test_gt_scale_is_applied(tmp_path: Path) -> None:
     gt = _gt_png(tmp_path / "g.png", np.full((2, 2), 2.0), scale=5000.0)
     pred = _inv_exr(tmp_path / "s.invdepth.exr", np.full((2, 2), 2.0))
     assert evaluate_paths(pred, gt, gt_scale=5000.0).summary["l1_rel"] == pytest.approx(0.0)
-    assert evaluate_paths(pred, gt, gt_scale=1000.0).summary["l1_rel"] == pytest.approx(0.8)  # g = 10 m
+    with pytest.warns(MvdepthWarning, match="--gt-scale 5000 would fit"):  # prediction / g = 0.2
+        assert evaluate_paths(pred, gt, gt_scale=1000.0).summary["l1_rel"] == pytest.approx(0.8)  # g = 10 m
 
 
 def test_folder_matching_lists_unmatched(tmp_path: Path) -> None:
@@ -228,3 +229,47 @@ def test_error_maps_written(tmp_path: Path) -> None:
     assert not np.array_equal(error_panel[0, 0], error_panel[-1, 0])
     with pytest.raises(MvdepthError, match="16-bit"):
         evaluate_paths(tmp_path / "maps" / "f1.error.png", gt, pred_kind="depth")
+
+
+# --- the ground truth's scale looks wrong (#17) --------------------------------------------------------------
+
+def _room(tmp_path: Path, gt_codes_per_m: float, gt_ext: str = ".png") -> tuple[Path, Path]:
+    """A prediction within 10 % of a 1-4 m ground truth, the ground truth written at `gt_codes_per_m`
+    (PNG) or in millimetres (EXR)."""
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1.0, 4.0, (24, 32))
+    pred = _inv_exr(tmp_path / "s.invdepth.exr", depth * rng.uniform(0.9, 1.1, depth.shape))
+    if gt_ext == ".png":
+        return pred, _gt_png(tmp_path / "s.png", depth, scale=gt_codes_per_m)
+    depth_io.write_exr(tmp_path / "s.exr", (depth * 1000.0).astype(np.float32))
+    return pred, tmp_path / "s.exr"
+
+
+@pytest.mark.parametrize("written,read,fix", [(1000.0, 5000.0, "1000"), (5000.0, 1000.0, "5000")])
+def test_eval_warns_when_the_ground_truth_scale_looks_wrong(tmp_path: Path, written: float, read: float,
+                                                            fix: str) -> None:
+    pred, gt = _room(tmp_path, written)
+    result = _run(pred, gt, "--gt-scale", read)
+    assert result.exit_code == 0, result.output
+    warning = [line for line in result.output.splitlines() if line.startswith("Warning: ")]
+    assert len(warning) == 1 and f"--gt-scale {fix} would fit" in warning[0], result.output
+    assert str(gt) in warning[0] and "median ratio" in warning[0]
+    right = _run(pred, gt, "--gt-scale", written)
+    assert right.exit_code == 0 and "Warning" not in right.output, right.output
+
+
+def test_eval_scale_hint_where_nothing_could_be_scored(tmp_path: Path) -> None:
+    pred, gt = _room(tmp_path, 1000.0)  # millimetre PNG read as 1 code per metre: 1000-4000 m, none scored
+    _assert_one_line_error(_run(pred, gt, "--gt-scale", 1), "no pixel could be scored", "--gt-scale 1000 would fit")
+    (tmp_path / "exr").mkdir()
+    pred, gt = _room(tmp_path / "exr", 1000.0, ".exr")  # EXR in millimetres
+    _assert_one_line_error(_run(pred, gt), "--gt-scale applies to PNG", "divide it by 1000")
+
+
+def test_eval_no_scale_warning_off_the_factors() -> None:
+    from mvdepth_cli.sanity import check_gt_scale
+
+    assert check_gt_scale(1.0, 5000.0, "g") is None and check_gt_scale(2.0, 5000.0, "g") is None
+    assert check_gt_scale(float("nan"), 5000.0, "g") is None
+    assert "--gt-scale 1000 would fit" in check_gt_scale(4.4, 5000.0, "g")
+    assert "--gt-scale 1000 would fit" in check_gt_scale(0.0012, 1.0, "g")
