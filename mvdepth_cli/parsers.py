@@ -151,6 +151,18 @@ def _matrix_pose(values: np.ndarray, path: str | Path, line: int | None) -> np.n
     return _check_translation(T, path, line)
 
 
+def pose_from_matrix(values: Sequence[float] | np.ndarray, source: str | Path) -> np.ndarray:
+    """12 (3x4) or 16 (4x4) row-major numbers of a camera-to-world pose from another file format
+    (e.g. JSON) -> 4x4, checked (and rounded rotations fixed) as a pose file line is; errors name
+    `source`."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(values) not in (12, 16):
+        raise file_error(source, f"has {len(values)} numbers; a pose needs 16 (4x4) or 12 (3x4)")
+    if not np.all(np.isfinite(values)):
+        raise file_error(source, "pose has a value that is not a finite number (NaN or inf)")
+    return _matrix_pose(values, source, None)
+
+
 def _pose_from_values(values: np.ndarray, path: str | Path, line: int) -> np.ndarray:
     n = len(values)
     if n in (7, 8):

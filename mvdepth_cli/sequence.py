@@ -293,7 +293,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                  precision: str = "fp32", resume: bool = True, point_cloud: bool = False, depth_scale: float = 5000.0,
                  progress: bool = True, predictor: Predictor | None = None, max_frames: int | None = None,
                  log: Callable[[str], None] | None = None, workers: int | None = None,
-                 pose_convention: str = "opencv", pose_direction: str = "c2w") -> SequenceResult:
+                 pose_convention: str = "opencv", pose_direction: str = "c2w", images: str | Path | None = None,
+                 scale: float | None = None) -> SequenceResult:
     """Depth maps of a posed sequence folder into `out_dir` (see the module docstring).
 
     Measurement frames follow the paper: frame 0, then each frame whose view angle (deg) or baseline
@@ -303,7 +304,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     the reader's notes. `max_frames`: stop before predicting frame max_frames + 1, unfinished.
     `workers`: frames predicted at once (None = `sequence_stream.plan_workers`' choice: 2 on a CPU
     with 2+ threads, each with half of torch's threads, which are restored afterwards; 1 on a GPU).
-    The files do not depend on it.
+    The files do not depend on it. `images`, `scale`: a COLMAP model's image folder and metres per
+    model unit (`datasets.open_sequence`); depths are written in the units `Sequence.depth_unit_m` says.
     """
     t_start = time.perf_counter()
     _check_settings(min_angle, min_baseline, measurements, every, depth_scale)
@@ -311,7 +313,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
     if pose_convention not in POSE_CONVENTIONS or pose_direction not in POSE_DIRECTIONS:
         raise MvdepthError(f"pose convention must be one of {', '.join(POSE_CONVENTIONS)} and direction one of "
                            f"{', '.join(POSE_DIRECTIONS)}")
-    seq = open_sequence(folder, format, intrinsics)
+    seq = open_sequence(folder, format, intrinsics, images=images, scale=scale)
+    unit = seq.depth_unit_m  # metres per unit of the written depths (1 unless a model's own units)
     raw_poses = [f.world_T_cam for f in seq.frames]
     for f in seq.frames:  # how the folder holds its poses, before anything else
         f.world_T_cam = to_opencv_c2w(f.world_T_cam, pose_convention, pose_direction)
@@ -395,11 +398,11 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                 inv, t_ms = f.future.result()
                 stage_s["cost_volume"] += t_ms["cost_volume_ms"] / 1e3
                 stage_s["network"] += t_ms["network_ms"] / 1e3
-                writer.submit(functools.partial(_write_frame, out, frame.name, inv, f.rgb, frame.K, depth_scale,
-                                                point_cloud, clipped))
+                writer.submit(functools.partial(_write_frame, out, frame.name, inv * unit if unit != 1.0 else inv,
+                                                f.rgb, frame.K, depth_scale, point_cloud, clipped))
                 n_pred += 1
             else:
-                inv = f.item.inv_depth
+                inv = f.item.inv_depth / unit if unit != 1.0 else f.item.inv_depth  # its EXR holds written units
                 n_resumed += 1
             n_saturated += max(saturated_fractions(inv, near_m, far_m)) > SATURATED_FRACTION
             t3 = time.perf_counter()
@@ -410,7 +413,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                 has_gt[f.n] = True
             t4 = time.perf_counter()
             if world is not None:
-                world.add(*world_points(inv, f.rgb, frame.K, frame.world_T_cam))
+                points_n3, colours_n3 = world_points(inv, f.rgb, frame.K, frame.world_T_cam)
+                world.add(points_n3 / unit if unit != 1.0 else points_n3, colours_n3)
             stage_s["metrics"] += t4 - t3
             stage_s["points"] += time.perf_counter() - t4
             rows.writerow(_csv_row(seq, f.job.index, list(f.job.meas), measurements, scored, metrics=metrics))
@@ -508,6 +512,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, format: str = "auto", 
                        "measurement_frames": len(keyframes), "with_ground_truth": int(has_gt.sum())},
             "skipped": [{"frame": f, "reason": r} for f, r in skipped],
             "settings": settings, "model": model,
+            **({"scale": seq.scale} if seq.scale else {}),
             "metrics": mean,
         }
         write_text(out / SUMMARY_JSON, _dump(summary))

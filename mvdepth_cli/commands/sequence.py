@@ -21,6 +21,11 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="Folder layout; auto recognises each and says which it chose.")
 @click.option("--intrinsics", default=None, help="K file (9 numbers or fx fy cx cy) or TUM preset fr1/fr2/fr3; "
                                                  "overrides the folder's own.")
+@click.option("--images", "images", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="COLMAP: the folder the model's image names are relative to [default: images/ beside the model].")
+@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="COLMAP, Nerfstudio: metres per unit of the poses (depths then in metres). COLMAP default: scaled "
+                   "internally by its 3D points' median depth, depths written in the model's units; Nerfstudio: 1.")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Checkpoint (default: the model shipped with mvdepth).")
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
@@ -51,9 +56,10 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
 def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, weights: Path | None, method: str,
             min_angle: float, min_baseline: float, measurements: int, every: int, device: str, precision: str,
             no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None, quiet: bool,
-            pose_convention: str, pose_direction: str) -> None:
+            pose_convention: str, pose_direction: str, images: Path | None, scale: float | None) -> None:
     """Depth maps for every frame of a posed sequence FOLDER (TUM RGB-D, 7-Scenes, DeepVideoMVS/ScanNet
-    export, or images with a pose file), choosing measurement frames as the paper's system does.
+    export, Nerfstudio transforms.json, COLMAP model, or images with a pose file), choosing measurement
+    frames as the paper's system does.
 
     Writes S.invdepth.exr, S.depth.png, S.preview.png per frame, and frames.csv, summary.json,
     timing.json in --out. A rerun resumes: frames already complete are not recomputed.
@@ -67,7 +73,8 @@ def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, we
                           min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
                           device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
                           depth_scale=depth_scale, progress=not quiet, log=say,
-                          workers=workers, pose_convention=pose_convention, pose_direction=pose_direction)
+                          workers=workers, pose_convention=pose_convention, pose_direction=pose_direction,
+                          images=images, scale=scale)
     counts, timing = result.summary["counts"], result.timing
     resumed = f" ({result.n_resumed} already done)" if result.n_resumed else ""
     no_pose = f" ({counts['without_pose']} without a pose)" if counts["without_pose"] else ""
@@ -81,4 +88,8 @@ def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, we
         m = result.metrics
         shown = "  ".join(f"{label} {m[key]:{spec}}" for key, label, spec in _SHOWN if m.get(key) == m.get(key))
         click.echo(f"metrics over {m['n_frames']} frames with ground truth: {shown}")
+    scale = result.summary.get("scale") or {}
+    if scale.get("depth_unit") == "model units":
+        click.echo(f"depths are in the COLMAP model's own units (scaled by {scale['metres_per_unit']:.4g} internally to "
+                   "the network's depths; --scale S, metres per unit, writes metres)")
     click.echo(f"wrote {result.out_dir}")

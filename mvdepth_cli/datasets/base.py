@@ -11,6 +11,7 @@ import numpy as np
 from ..errors import MvdepthError, file_error
 from ..parsers import read_intrinsics
 from ..sanity import check_baseline, check_pose_units
+from ..undistort import Undistortion
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 # Outputs of `mvdepth` itself, never taken as input images.
@@ -30,6 +31,7 @@ class Frame:
     depth_scale: float = 1000.0
     depth_invalid: tuple[int, ...] = (0,)
     position: int | None = None  # its place in the recording, frames left out (no pose) counted; None = its index
+    undistort: Undistortion | None = None  # a distorted camera's remap to the pinhole K (applied when read)
 
 
 @dataclass
@@ -45,6 +47,10 @@ class Sequence:
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     pose_quaternions: bool = False  # the poses were read from qx qy qz qw columns (their order is checked)
+    # metres (as the frames' poses hold them) per unit of the depths to write: 1 writes metres; a COLMAP
+    # model read without --scale is scaled to the network's depths and writes depths in its own units
+    depth_unit_m: float = 1.0
+    scale: dict | None = None  # how the poses were scaled (for summary.json), None when they were not
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -62,7 +68,9 @@ class Sequence:
         """Frame i's colour image, uint8 H x W x 3 RGB."""
         from ..depth_io import read_rgb
 
-        return read_rgb(self.frames[i].image_path)
+        f = self.frames[i]
+        rgb = read_rgb(f.image_path)
+        return rgb if f.undistort is None else f.undistort.apply(rgb)
 
     def check_files(self, images: Iterable[int], depths: Iterable[int] = ()) -> tuple[int, int] | None:
         """Check the headers of frames' colour images (all of one size) and depth PNGs (16-bit,
@@ -99,7 +107,10 @@ class Sequence:
         f = self.frames[i]
         if f.depth_path is None:
             return None
-        return read_depth_png(f.depth_path, f.depth_scale, f.depth_invalid)
+        depth = read_depth_png(f.depth_path, f.depth_scale, f.depth_invalid)
+        if f.undistort is not None and depth.shape[1::-1] == f.undistort.size:
+            depth = f.undistort.apply(depth, nearest=True)
+        return depth
 
 
 def natural_key(name: str) -> list[int | str]:
