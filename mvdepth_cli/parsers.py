@@ -179,7 +179,9 @@ def _read_pose_rows(path: str | Path, allowed: Sequence[int], need: str) -> tupl
     lines, table = [], []
     for line, fields in rows:
         if len(fields) not in allowed:
-            raise file_error(path, f"has {len(fields)} numbers; a pose line needs {need}", line)
+            colmap = (" (a COLMAP images.txt: run `mvdepth sequence --format colmap` on its model folder)"
+                      if Path(path).name == "images.txt" else "")
+            raise file_error(path, f"has {len(fields)} numbers; a pose line needs {need}{colmap}", line)
         if len(fields) != len(first):
             raise file_error(path, f"has {len(fields)} numbers but line {first_line} has {len(first)}", line)
         lines.append(line)

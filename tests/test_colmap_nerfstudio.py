@@ -316,3 +316,14 @@ def test_options_that_do_not_apply_and_pycolmap_missing(tmp_path: Path, scene: d
     folder = write_colmap(tmp_path / "c", scene, binary=False)
     monkeypatch.setitem(sys.modules, "pycolmap", None)  # as if it were not installed
     _assert_one_line_error(_sequence(folder, tmp_path), "pycolmap", "pip install 'mvdepth[colmap]'")
+
+
+def test_colmap_images_txt_given_as_a_pose_file_points_to_the_colmap_format(tmp_path: Path, scene: dict) -> None:
+    from mvdepth_cli.parsers import read_poses
+
+    folder = write_colmap(tmp_path / "p", scene, binary=False)
+    with pytest.raises(MvdepthError, match="images.txt:.*--format colmap"):
+        read_poses(folder / "sparse" / "0" / "images.txt")
+    (folder / "sparse" / "1").mkdir()
+    colmap_model(scene).write_binary(str(folder / "sparse" / "1"))
+    assert "other models beside it not used: 1" in " ".join(open_sequence(folder, scale=1.0).notes)

@@ -188,6 +188,10 @@ def read(folder: Path, intrinsics: str | Path | None = None, images: str | Path 
         raise file_error(model, "the COLMAP model has no registered images")
     root = _image_root(folder, model, images, registered[0].name)
     notes = [f"COLMAP {_KINDS[_model_kind(model)]} model: {model}", f"images: {root}"]
+    others = sorted(p.name for p in model.parent.iterdir() if p != model and p.is_dir() and _model_kind(p)) \
+        if model.name == "0" else []
+    if others:
+        notes.append(f"other models beside it not used: {', '.join(others)} (give the one to use as FOLDER)")
     present, skipped = [], []
     for image in registered:
         (present if (root / image.name).is_file() else skipped).append(image)
