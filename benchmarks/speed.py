@@ -5,7 +5,8 @@ Everything is measured in the same run: GEMM GFLOP/s (fp32, bf16; fp16 on CUDA) 
 the tool uses; the cost volume; network and `Predictor.predict` end to end for the default model
 and the full-width one (random weights: speed does not depend on them) in each precision, with
 counted FLOPs and the time as a multiple of the FLOP bound; `sequence` throughput on a synthetic
-posed folder; peak RSS of `mvdepth predict` with the full model; SGM and planesweep; load average
+posed folder; peak RSS of `mvdepth predict` with the full model; SGM and planesweep; each compiled
+kernel against its numpy twin (`native_kernels.py`); load average
 at start and end (timings swing with load: on a shared machine compare only figures of one run).
 
     python benchmarks/speed.py [--device cpu|cuda] [--json FILE] [--quick] [--threads N] [--compile]
@@ -27,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 
+import native_kernels  # benchmarks/native_kernels.py, beside this script
 from mvdepth_cli import cost_volume as cost_volume_module, native
 from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
 from mvdepth_cli.classical import hybrid_statistics, planesweep_inverse_depth, sgm_inverse_depth
@@ -330,8 +332,8 @@ def main() -> None:
             run = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
             sub_res = json.loads(run.stdout.strip().splitlines()[-1])
             res["models_avx2"], res["machine_avx2"] = sub_res["models"], sub_res["machine"]
-            print(f"as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2; the compiled kernels pick their "
-                  f"path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
+            print("as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2; the compiled kernels pick their "
+                  "path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
                                                    for r in res["models_avx2"]))
 
         res["sequence"] = []
@@ -386,6 +388,9 @@ def main() -> None:
           + ", ".join(f"{t} thread{'s' * (t > 1)} {v:.0f} ms" for t, v in res["sgm_ms_threads"].items())
           + f", default {res['sgm_ms']:.0f} ms; without the compiled kernels {res['sgm_torch_ms']:.0f} ms "
           f"({res['sgm_torch_ms'] / res['sgm_ms']:.1f}x); planesweep: {res['planesweep_ms']:.1f} ms")
+    if native.available():  # each compiled kernel against its numpy twin (native_kernels.py)
+        res["native_kernels"] = native_kernels.run(640, 480, 10 if args.quick else 50)
+        native_kernels.print_tables(res["native_kernels"])
 
     rows = {(r["model"], r["method"], r["precision"]): r for r in res["models"] if not r["compiled"]}
     full_low = rows.get(("full", "network", "bf16"), rows[("full", "network", "fp32")])

@@ -6,29 +6,21 @@ far, and the planes' inverse depths `inv_depths_d` (1/m, `geometry.inverse_depth
 returns inverse depth (H, W) float32 in 1/m. Planes uniform in inverse depth make neighbouring
 labels neighbouring inverse depths, which is what the SGM penalties P1 / P2 assume.
 
-SGM runs on the compiled kernels (`native`) where they were built: two raster passes of 4 paths
-each (forward and backward, on two threads), reading the volume and writing the total once per
-pass. Without them `_sweep` advances all paths at once in torch ops; the numbers agree to float32
-rounding (tests compare both with a per-pixel loop).
+SGM (`sgm_aggregate`, `sgm_inverse_depth`) runs its sweeps in `sgm_sweep`: two compiled raster
+passes of 4 paths each (forward and backward, on two threads) where the kernels were built, else
+every path at once in torch ops; the numbers agree to float32 rounding (tests compare both with a
+per-pixel loop). The minimum's selection chooses its kernel in `_select_rows`.
 """
 from __future__ import annotations
 
-import os
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from functools import partial
 
 import cv2
 import numpy as np
-import torch
 
 from . import native
-
-# Directions of travel (dy, dx) of the aggregation paths; pixel p takes over from p - (dy, dx).
-SGM_PATHS: dict[int, tuple[tuple[int, int], ...]] = {
-    4: ((0, 1), (0, -1), (1, 0), (-1, 0)),
-    8: ((0, 1), (1, 1), (-1, 1), (0, -1), (1, -1), (-1, -1), (1, 0), (-1, 0)),
-}
+from .sgm_sweep import aggregate_rows, check_penalties, check_threads, kernel_workers, path_directions, pixel_rows
 
 
 def _check_volume(cost_dhw: np.ndarray, inv_depths_d: np.ndarray | None = None,
@@ -98,222 +90,9 @@ def planesweep_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, box
     return winner_take_all(cost_dhw, inv_depths_d, axis=0)
 
 
-def _pixel_rows(cost_dhw: np.ndarray) -> torch.Tensor:
-    """(D, H, W) -> (H*W, D + 1) float32 tensor: one row of plane costs per pixel (row-major) and
-    a column of +inf (see `_sweep`)."""
-    d, h, w = cost_dhw.shape
-    cost_pe = np.empty((h * w, d + 1), np.float32)
-    cost_pe[:, :d] = cost_dhw.reshape(d, h * w).T  # numpy's strided copy is the fastest here (~5 ms)
-    cost_pe[:, d] = np.inf
-    return torch.from_numpy(cost_pe)
-
-
-def _spreads_p(cost_pd: np.ndarray, n: int | None = None) -> np.ndarray:
-    """Per pixel median - min over the first n (all) columns of a (P, D) array; extra columns must be
-    +inf (they sort last). np.sort on rows is far faster than np.median here, more so contiguous."""
-    sorted_pd = np.sort(cost_pd, axis=1)
-    n = sorted_pd.shape[1] if n is None else n
-    return 0.5 * (sorted_pd[:, (n - 1) // 2] + sorted_pd[:, n // 2]) - sorted_pd[:, 0]
-
-
-def _pixel_spreads(cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
-    """Per pixel (median over planes - min over planes) of a C-contiguous (D, H, W) volume -> (H*W,)."""
-    if native.kernels() is not None:
-        return _native_rows(cost_dhw, _workers(threads), spreads=True)[1]
-    return _spreads_p(_pixel_rows(cost_dhw).numpy(), cost_dhw.shape[0])
-
-
 def cost_spread(cost_dhw: np.ndarray) -> float:
     """s = median over pixels of (median over planes - min over planes), in cost units (>= 0)."""
-    return float(np.median(_pixel_spreads(_check_volume(cost_dhw))))
-
-
-def _schedule(h: int, w: int, directions: Sequence[tuple[int, int]]) -> tuple[torch.Tensor, list[list[int]]]:
-    """State rows of the sweep that runs every path at once.
-
-    Each path owns a block of rows, one per scanline: rows y for paths that move along x (diagonals
-    included), columns x for vertical ones. At step t a block treats one image line, the column
-    x = t (W-1-t going left) or the row y = t (H-1-t going up), and its row r takes over from
-    row prev_r[r] of step t-1; prev_r = R (the number of rows) is a zero row: a path enters there.
-    Paths that treat the same line are adjacent, one entry of `lines` [first row, paths, rows per
-    path, dy, dx, steps] (dy = 0 for lines along x); longest-running lines first, so the rows
-    still running at any step are a prefix.
-    """
-    by_line: dict[tuple[int, int], list[int]] = {}
-    for dy, dx in directions:  # checked by `_directions`
-        by_line.setdefault((0, dx) if dx else (dy, 0), []).append(dy)
-    prevs, lines, base = [], [], 0
-    for (line_dy, line_dx), dys in sorted(by_line.items(), key=lambda item: -(w if item[0][1] else h)):
-        n, steps = (h, w) if line_dx else (w, h)
-        lines.append([base, len(dys), n, line_dy, line_dx, steps])
-        for dy in dys:
-            src = torch.arange(n) - (dy if line_dx else 0)  # the predecessor of row y lies on row y - dy
-            prevs.append(torch.where((src >= 0) & (src < n), base + src, -1))
-            base += n
-    prev_r = torch.cat(prevs)
-    prev_r[prev_r < 0] = base
-    return prev_r, lines
-
-
-def _sweep(cost_pe: torch.Tensor, h: int, w: int, p1: float, p2: float,
-           directions: Sequence[tuple[int, int]]) -> torch.Tensor:
-    """Sum over `directions` of L_r, shape (H*W, D+1) float32 (column D scratch); cost_pe from `_pixel_rows`.
-
-    The recursion is run as min(L - m, L[d-1] - m + P1, L[d+1] - m + P1, P2) with m = min_k L, the
-    same numbers as the issue's form. Rows carry a +inf sentinel after the D labels so that the
-    d +- 1 neighbours are a shift of the flattened state: label 0 of one row never sees the last
-    label of the row before. All pixels of all lines of all paths advance together.
-    """
-    e = cost_pe.shape[1]
-    cost_hwe = cost_pe.view(h, w, e)
-    total_pe = torch.zeros(h * w, e)
-    total_hwe = total_pe.view(h, w, e)
-    prev_r, lines = _schedule(h, w, directions)
-    rows = len(prev_r)
-    state_re = torch.zeros(rows + 1, e)  # row `rows` stays zero
-    state_re[:, -1] = float("inf")
-    prev_re, work_re, min_r1 = torch.empty(rows, e), torch.empty(rows, e), torch.empty(rows, 1)
-    line_sum_ne = torch.empty(max(h, w), e)
-    # per line: its paths' rows as one (paths, n, e) block, so that adding the line's costs to all of
-    # them, and summing them for the total, are one op each (each op costs microseconds of dispatch)
-    blocks = [(prev_re[base:base + count * n].view(count, n, e), state_re[base:base + count * n].view(count, n, e),
-               line_sum_ne[:n]) for base, count, n, _, _, _ in lines]
-    views = {}  # per number of running rows: the prefixes of the buffers
-    for t in range(max(line[5] for line in lines)):
-        running = [k for k, line in enumerate(lines) if t < line[5]]
-        last = lines[running[-1]]
-        active = last[0] + last[1] * last[2]
-        if active not in views:
-            prev, work = prev_re[:active], work_re[:active]
-            views[active] = (prev_r[:active], prev, work, min_r1[:active], prev.view(-1), work.view(-1))
-        prev_a, prev, work, min_a1, prev_flat, work_flat = views[active]
-        torch.index_select(state_re, 0, prev_a, out=prev)
-        torch.amin(prev, dim=1, keepdim=True, out=min_a1)
-        prev.sub_(min_a1)
-        torch.add(prev, p1, out=work)
-        torch.minimum(prev_flat[1:], work_flat[:-1], out=prev_flat[1:])
-        torch.minimum(prev_flat[:-1], work_flat[1:], out=prev_flat[:-1])
-        prev.clamp_(max=p2)
-        for k in running:
-            _, count, _, dy, dx, _ = lines[k]
-            prev_cne, state_cne, line_sum = blocks[k]
-            if dx:
-                x = t if dx > 0 else w - 1 - t
-                cost_ne, total_ne = cost_hwe[:, x], total_hwe[:, x]
-            else:
-                y = t if dy > 0 else h - 1 - t
-                cost_ne, total_ne = cost_hwe[y], total_hwe[y]
-            torch.add(prev_cne, cost_ne, out=state_cne)
-            if count == 1:
-                total_ne.add_(state_cne[0])
-            else:  # paths that share the line are summed in cache first: one pass over the big total
-                torch.sum(state_cne, dim=0, out=line_sum)
-                total_ne.add_(line_sum)
-    return total_pe
-
-
-def _native_passes(directions: Sequence[tuple[int, int]]) -> list[tuple[bool, int]]:
-    """Directions -> raster passes of the compiled sweep, (backward, 4-bit path mask) each; a direction
-    given twice goes to a further pass, so that it is counted twice as in `_sweep`."""
-    passes: list[list[int]] = [[0, 0]]  # masks of forward, backward passes, in pairs
-    for dy, dx in directions:
-        backward = dy < 0 or (dy == 0 and dx < 0)
-        bit = 1 << (0 if dy == 0 else 3 if dx == 0 else 1 if dx == dy else 2)
-        for pair in passes:
-            if not pair[backward] & bit:
-                pair[backward] |= bit
-                break
-        else:
-            passes.append([0, 0])
-            passes[-1][backward] = bit
-    return [(bool(b), mask) for pair in passes for b, mask in enumerate(pair) if mask]
-
-
-def raster_passes(directions: Sequence[tuple[int, int]], like: np.ndarray, run_pass: Callable[..., None],
-                  workers: int) -> list[np.ndarray]:
-    """Run a compiled SGM kernel's raster passes for `directions`: `run_pass(total, backward, mask,
-    accumulate)` fills or adds to `total`. Returns arrays shaped as `like` whose sum is the
-    aggregation, one for the forward and one for the backward passes (so the sums are the same on 1
-    or 2 threads); with workers >= 2 the two run at once."""
-    passes = _native_passes(directions)
-    groups = [group for group in ([p for p in passes if not p[0]], [p for p in passes if p[0]]) if group]
-    totals = [np.empty_like(like) for _ in groups]
-
-    def run(group: list[tuple[bool, int]], total: np.ndarray) -> None:
-        for k, (backward, mask) in enumerate(group):
-            run_pass(total, backward, mask, k > 0)
-
-    calls = [partial(run, group, total) for group, total in zip(groups, totals)]
-    if workers >= 2:
-        native.run_parallel(calls)
-    else:
-        for call in calls:
-            call()
-    return totals
-
-
-def _sweep_native(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
-                  directions: Sequence[tuple[int, int]], workers: int) -> list[np.ndarray]:
-    """`_sweep` by the compiled kernels: `raster_passes` of `sgm_pass` over pixel rows (H*W, E)."""
-    kernels = native.kernels()
-    d = cost_pe.shape[1] - 1
-    return raster_passes(directions, cost_pe, lambda total, backward, mask, accumulate: kernels.sgm_pass(
-        cost_pe, total, h, w, d, d + 1, p1, p2, backward, mask, accumulate), workers)
-
-
-def _native_rows(cost_dhw: np.ndarray, workers: int, spreads: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """`_pixel_rows` (as numpy) and, if asked, `_spreads_p` by the compiled kernels, rows split over workers."""
-    kernels = native.kernels()
-    d, h, w = cost_dhw.shape
-    rows_pe = np.empty((h * w, d + 1), np.float32)
-    spreads_p = np.empty(h * w, np.float32) if spreads else np.empty(1, np.float32)
-    native.run_parallel([partial(kernels.pixel_rows, cost_dhw, rows_pe, spreads_p, d, h, w, d + 1, y0, y1, spreads)
-                         for y0, y1 in native.spans(h, workers)])
-    return rows_pe, spreads_p if spreads else None
-
-
-def _workers(threads: int | None) -> int:
-    """Threads for the compiled kernels: `threads`, or (None) this machine's cores (at most 8)."""
-    if threads is None:
-        return max(1, min(os.cpu_count() or 1, 8))
-    return int(threads)
-
-
-def _directions(paths: int, directions: Sequence[tuple[int, int]] | None) -> Sequence[tuple[int, int]]:
-    if directions is not None:
-        if len(directions) == 0:
-            raise ValueError("need at least one path direction")
-        for dy, dx in directions:
-            if (dy, dx) == (0, 0) or max(abs(dy), abs(dx)) != 1:
-                raise ValueError(f"path direction must be one of the 8 neighbours, got {(dy, dx)}")
-        return directions
-    if paths not in SGM_PATHS:
-        raise ValueError(f"paths must be one of {sorted(SGM_PATHS)}, got {paths}")
-    return SGM_PATHS[paths]
-
-
-@contextmanager
-def _torch_threads(threads: int | None) -> Iterator[None]:
-    """Run the block with torch's intra-op thread count at `threads` (None: as it is)."""
-    before = torch.get_num_threads()
-    if threads is not None:
-        _check_threads(threads)
-        torch.set_num_threads(int(threads))
-    try:
-        with torch.inference_mode():
-            yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def _check_threads(threads: int | None) -> None:
-    if threads is not None and (int(threads) != threads or threads < 1):
-        raise ValueError(f"threads must be a positive integer or None, got {threads}")
-
-
-def _check_penalties(p1: float, p2: float) -> None:
-    if not (np.isfinite(p1) and np.isfinite(p2) and p1 >= 0 and p2 >= 0):
-        raise ValueError(f"SGM penalties must be finite and >= 0, got P1={p1}, P2={p2}")
+    return float(np.median(pixel_rows(_check_volume(cost_dhw), None, spreads=True)[1]))
 
 
 def sgm_aggregate(cost_dhw: np.ndarray, p1: float, p2: float, paths: int = 8,
@@ -324,34 +103,19 @@ def sgm_aggregate(cost_dhw: np.ndarray, p1: float, p2: float, paths: int = 8,
     (axis-aligned); `directions` (dy, dx) pairs instead pick the paths, e.g. one for tests.
 
     `threads`: with the compiled kernels (`native`), the forward and backward raster passes run on
-    two threads when threads >= 2 (None: this machine's cores). Without them the sweep is ~7000
-    small torch ops, and None means one thread: 2 make them ~1.3x faster on an idle 2-core
-    machine, but while other processes hold the cores every op can wait for a descheduled thread
-    (measured 0.3-20 s per 320x256x64 volume, against 0.13-0.3 s on one).
+    two threads when threads >= 2 (None: this machine's cores). Without them the sweep is thousands
+    of small torch ops, and None means one thread: while other processes hold the cores every op
+    can wait for a descheduled thread, which makes more threads far slower on a busy machine.
     """
     cost_dhw = _check_volume(cost_dhw)
-    _check_penalties(p1, p2)
-    _check_threads(threads)
+    check_penalties(p1, p2)
+    check_threads(threads)
     d, h, w = cost_dhw.shape
-    directions = _directions(paths, directions)
-    cost_pe = _native_rows(cost_dhw, _workers(threads), spreads=False)[0] if native.kernels() is not None \
-        else _pixel_rows(cost_dhw).numpy()
-    total_pe = _aggregate_rows(cost_pe, h, w, float(p1), float(p2), directions, threads)
-    return cv2.transpose(total_pe)[:d].reshape(d, h, w)  # rows 0..D-1 of the transpose: contiguous
-
-
-def _aggregate_rows(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
-                    directions: Sequence[tuple[int, int]], threads: int | None) -> np.ndarray:
-    """The SGM aggregation of pixel rows (`_pixel_rows` as numpy) -> (H*W, D+1) float32: the compiled
-    raster passes summed where they were built, else `_sweep` (one thread unless `threads`)."""
-    if native.kernels() is not None:
-        totals = _sweep_native(cost_pe, h, w, p1, p2, directions, min(_workers(threads), 2))
-        total_pe = totals[0]
-        for other in totals[1:]:
-            np.add(total_pe, other, out=total_pe)
-        return total_pe
-    with _torch_threads(1 if threads is None else threads):
-        return _sweep(torch.from_numpy(cost_pe), h, w, p1, p2, directions).numpy()
+    cost_pe = pixel_rows(cost_dhw, threads, spreads=False)[0]
+    totals = aggregate_rows(cost_pe, h, w, float(p1), float(p2), path_directions(paths, directions), threads)
+    for other in totals[1:]:
+        np.add(totals[0], other, out=totals[0])
+    return cv2.transpose(totals[0])[:d].reshape(d, h, w)  # rows 0..D-1 of the transpose: contiguous
 
 
 def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor: float = 2.0,
@@ -364,36 +128,32 @@ def sgm_inverse_depth(cost_dhw: np.ndarray, inv_depths_d: np.ndarray, p1_factor:
     information (every pixel's costs equal over the planes) gives the far plane everywhere.
     """
     cost_dhw = _check_volume(cost_dhw, inv_depths_d)
-    _check_penalties(p1_factor, p2_factor)
-    _check_threads(threads)
+    check_penalties(p1_factor, p2_factor)
+    check_threads(threads)
     d, h, w = cost_dhw.shape
-    directions = _directions(paths, None)
-    kernels = native.kernels()
-    if kernels is not None:
-        cost_pe, spreads_p = _native_rows(cost_dhw, _workers(threads), spreads=True)
-    else:
-        cost_pe = _pixel_rows(cost_dhw)
-        spreads_p = _spreads_p(cost_pe.numpy(), d)
+    directions = path_directions(paths, None)
+    cost_pe, spreads_p = pixel_rows(cost_dhw, threads, spreads=True)
     spread = float(np.median(spreads_p))
     if spread <= 0.0:
         spread = float(spreads_p.mean())
-    p1, p2 = p1_factor * spread, p2_factor * spread
-    if kernels is not None:
-        totals = _sweep_native(cost_pe, h, w, p1, p2, directions, min(_workers(threads), 2))
-        if d > 1024:  # beyond the kernel's stack buffer: numpy's argmin and parabola
-            total = totals[0] if len(totals) == 1 else np.add(totals[0], totals[1], out=totals[0])
-            total[:, d] = np.inf
-            return _refine_minimum(total, np.argmin(total, axis=1)[:, None], d, inv_depths_d, axis=1).reshape(h, w)
-        second = totals[-1]  # ignored where there is one
-        position = np.empty(h * w, np.float64)
-        native.run_parallel([partial(kernels.select_minimum, totals[0], second, position, d, d + 1, first, stop,
-                                     len(totals) > 1) for first, stop in native.spans(h * w, _workers(threads))])
-        return _label_to_inv_depth(position, inv_depths_d).reshape(h, w)
-    with _torch_threads(1 if threads is None else threads):
-        total = _sweep(cost_pe, h, w, p1, p2, directions).numpy()
-    total[:, d] = np.inf  # contiguous rows: argmin over them is ~2x faster than over the first d columns
-    i = np.argmin(total, axis=1)[:, None]
-    return _refine_minimum(total, i, d, inv_depths_d, axis=1).reshape(h, w)
+    totals = aggregate_rows(cost_pe, h, w, p1_factor * spread, p2_factor * spread, directions, threads)
+    return _select_rows(totals, d, inv_depths_d, threads).reshape(h, w)
+
+
+def _select_rows(totals: list[np.ndarray], d: int, inv_depths_d: np.ndarray, threads: int | None) -> np.ndarray:
+    """`winner_take_all` over the first d columns of the sum of `totals` ((P, D+1) float32 arrays, which
+    it may overwrite) -> (P,) float32 inverse depth: by the compiled `select_minimum` (one pass over
+    both, pixels split over `threads`) where it was built and d fits its stack buffer, else numpy."""
+    kernel = native.kernel("select_minimum")
+    if kernel is not None and d <= 1024:
+        n = totals[0].shape[0]
+        position = np.empty(n, np.float64)
+        native.run_parallel([partial(kernel, totals[0], totals[-1], position, d, d + 1, first, stop, len(totals) > 1)
+                             for first, stop in native.spans(n, kernel_workers(threads))])
+        return _label_to_inv_depth(position, inv_depths_d)
+    total = totals[0] if len(totals) == 1 else np.add(totals[0], totals[1], out=totals[0])
+    total[:, d] = np.inf  # contiguous rows: argmin over them is faster than over the first d columns
+    return _refine_minimum(total, np.argmin(total, axis=1)[:, None], d, inv_depths_d, axis=1)
 
 
 def hybrid_statistics(cost_dhw: np.ndarray) -> tuple[float, float]:

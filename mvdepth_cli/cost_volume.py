@@ -14,7 +14,6 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from functools import partial
-from types import ModuleType
 
 import cv2
 import numpy as np
@@ -107,7 +106,7 @@ def cost_volume_fast(
             raise ValueError(f"out_dhw must be float32 {(n_planes, h, w)}, C-contiguous "
                              f"{'as (H, W, D)' if planes_last else ''}, got {out_dhw.dtype} {out_dhw.shape}")
     workers = max(1, min(cv2.getNumThreads() if threads is None else int(threads), n_planes))
-    kernels = native.kernels()
+    kernel = native.kernel("cost_rows")
 
     def run_opencv() -> None:
         if planes_last:
@@ -116,8 +115,8 @@ def cost_volume_fast(
         else:
             _cost_opencv(ref_hw3, meas_list_hw3, homs_list_d33, cost, workers)
 
-    if kernels is not None and (h + 3) * (w + 3) * 4 < 2**31:  # the kernel's tap offsets are 32-bit
-        run_native = partial(_cost_native, kernels, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
+    if kernel is not None and (h + 3) * (w + 3) * 4 < 2**31:  # the kernel's tap offsets are 32-bit
+        run_native = partial(_cost_native, kernel, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
         # planes-last, the kernel writes the network's layout directly where OpenCV needs a transposing
         # copy after it (1.4x slower on a Zen 2 EPYC): no contest, and nothing measured
         path = "native" if planes_last else \
@@ -178,14 +177,14 @@ def _padded_images(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray]) -> 
     return ref4, padded
 
 
-def _cost_native(kernels: ModuleType, ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
+def _cost_native(kernel: Callable[..., None], ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
                  homs_list_d33: Sequence[np.ndarray], cost: np.ndarray, planes_last: bool, workers: int) -> None:
     """Fill cost ((D, H, W), or (H, W, D) where planes_last) by the compiled kernel, rows split over workers."""
     h, w = ref_hw3.shape[:2]
     ref4, padded = _padded_images(ref_hw3, meas_list_hw3)
     homs = np.ascontiguousarray(np.stack([np.asarray(H, np.float64) for H in homs_list_d33]))  # (M, D, 3, 3)
     n_planes = homs.shape[1]
-    native.run_parallel([partial(kernels.cost_rows, ref4, padded, homs, cost, n_planes, h, w, y0, y1, planes_last)
+    native.run_parallel([partial(kernel, ref4, padded, homs, cost, n_planes, h, w, y0, y1, planes_last)
                          for y0, y1 in native.spans(h, workers)])
 
 
@@ -234,14 +233,14 @@ def cost_volume_window(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
     if lo.shape != (h, w) or not 1 <= k <= n_planes or lo.min() < 0 or lo.max() + k > n_planes:
         raise ValueError(f"windows of {k} planes from first planes of shape {lo.shape} (range {lo.min()}.."
                          f"{lo.max()}) do not fit {n_planes} planes of a {h}x{w} image")
-    kernels = native.kernels()
-    affine = affine_homographies(homs_list_d33) if kernels is not None else None
-    if affine is None or not hasattr(kernels, "window_cost_rows") or (h + 3) * (w + 3) * 4 >= 2**31:
+    kernel = native.kernel("window_cost_rows")
+    affine = affine_homographies(homs_list_d33) if kernel is not None else None
+    if affine is None or (h + 3) * (w + 3) * 4 >= 2**31:
         return window_costs(cost_volume_fast(ref_hw3, meas_list_hw3, homs_list_d33, threads=threads), lo, k)
     ref4, padded = _padded_images(ref_hw3, meas_list_hw3)
     out = np.empty((h, w, k), np.float32)
     workers = max(1, cv2.getNumThreads() if threads is None else int(threads))
-    native.run_parallel([partial(kernels.window_cost_rows, ref4, padded, *affine, lo, out, n_planes, h, w, k, y0, y1)
+    native.run_parallel([partial(kernel, ref4, padded, *affine, lo, out, n_planes, h, w, k, y0, y1)
                          for y0, y1 in native.spans(h, workers)])
     return out
 

@@ -72,10 +72,10 @@ def depth_metrics(pred_depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarra
         valid = np.asarray(valid, dtype=bool)
         if valid.shape != gt.shape:
             raise ValueError(f"valid mask shape {valid.shape} differs from ground truth {gt.shape}")
-    kernels = native.kernels()
-    if valid is None and kernels is not None:  # one pass, same sums to float64 rounding
+    kernel = native.kernel("metric_sums")
+    if valid is None and kernel is not None:  # one pass, same sums to float64 rounding
         rows = gt.shape[0] if gt.ndim == 2 else 1
-        sums = kernels.metric_sums(np.ascontiguousarray(pred), np.ascontiguousarray(gt), rows,
+        sums = kernel(np.ascontiguousarray(pred), np.ascontiguousarray(gt), rows,
                                    gt.size // max(rows, 1), float(min_depth), float(max_depth), CP_THRESHOLD, DELTA)
     else:
         sums = _metric_sums(pred, gt, valid, min_depth, max_depth)

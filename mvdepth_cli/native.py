@@ -27,6 +27,13 @@ def kernels() -> ModuleType | None:
     return _module if _enabled else None
 
 
+def kernel(name: str) -> Callable[..., Any] | None:
+    """The compiled function `name`, or None where the module is missing, switched off, or was built
+    without it (an older build): the caller then runs its numpy / torch code. Each kernel's caller
+    asks once, in the one function that chooses between the two."""
+    return getattr(_module, name, None) if _enabled and _module is not None else None
+
+
 def available() -> bool:
     """Whether the compiled module was built (whatever the switch says)."""
     return _module is not None

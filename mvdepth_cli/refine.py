@@ -21,8 +21,8 @@ from functools import partial
 import numpy as np
 
 from . import native
-from .classical import (_check_penalties, _check_threads, _directions, _label_to_inv_depth, _refined_position, _workers,
-                        raster_passes)
+from .classical import _label_to_inv_depth, _refined_position
+from .sgm_sweep import check_penalties, check_threads, kernel_workers, path_directions, raster_passes
 from .cost_volume import cost_volume_window
 
 
@@ -98,14 +98,14 @@ def window_sgm_aggregate(cost_hwk: np.ndarray, lo_hw: np.ndarray, p1: float, p2:
     lo_hw = np.ascontiguousarray(lo_hw, dtype=np.int32)
     if lo_hw.shape != (h, w):
         raise ValueError(f"first planes of shape {lo_hw.shape} for window costs of shape {cost_hwk.shape}")
-    _check_penalties(p1, p2)
-    _check_threads(threads)
-    directions = _directions(paths, directions)
-    kernels = native.kernels()
-    if kernels is not None and hasattr(kernels, "window_sgm_pass"):
-        totals = raster_passes(directions, cost_hwk, lambda total, backward, mask, accumulate: kernels.window_sgm_pass(
+    check_penalties(p1, p2)
+    check_threads(threads)
+    directions = path_directions(paths, directions)
+    kernel = native.kernel("window_sgm_pass")
+    if kernel is not None:
+        totals = raster_passes(directions, cost_hwk, lambda total, backward, mask, accumulate: kernel(
             cost_hwk, lo_hw, total, h, w, k, float(p1), float(p2), backward, mask, accumulate),
-            min(_workers(threads), 2))
+            min(kernel_workers(threads), 2))
         for other in totals[1:]:
             np.add(totals[0], other, out=totals[0])
         return totals[0]
@@ -137,14 +137,14 @@ def select_in_window(total_hwk: np.ndarray, lo_hw: np.ndarray, inv_depths_d: np.
         raise ValueError(f"first planes {np.shape(lo_hw)} and prior {np.shape(prior_inv_hw)} for a total of shape "
                          f"{total_hwk.shape}")
     prior = np.asarray(prior_inv_hw, np.float32).reshape(-1)
-    kernels = native.kernels()
-    if kernels is not None and hasattr(kernels, "window_select"):
+    kernel = native.kernel("window_select")
+    if kernel is not None:
         total = np.ascontiguousarray(total_hwk, dtype=np.float32)
         cost = np.ascontiguousarray(cost_hwk, dtype=np.float32)
         lo32 = np.ascontiguousarray(lo_hw, dtype=np.int32)
         position = np.empty(h * w, np.float64)
-        native.run_parallel([partial(kernels.window_select, total, cost, lo32, position, k, d, p0, p1)
-                             for p0, p1 in native.spans(h * w, _workers(threads))])
+        native.run_parallel([partial(kernel, total, cost, lo32, position, k, d, p0, p1)
+                             for p0, p1 in native.spans(h * w, kernel_workers(threads))])
         keep = position < 0
         out = _label_to_inv_depth(np.where(keep, 0.0, position), inv_depths_d)
         return _banded(np.where(keep, prior, out), prior, band).reshape(h, w)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from mvdepth_cli import classical, geometry, native
+from mvdepth_cli.sgm_sweep import SGM_PATHS
 
 PLANES_64 = geometry.inverse_depth_planes(64, 0.5, 50.0)
 
@@ -65,7 +66,7 @@ def small_volume() -> np.ndarray:
     return np.random.default_rng(3).uniform(0.0, 4.0, (8, 7, 9)).astype(np.float32)
 
 
-@pytest.mark.parametrize("direction", classical.SGM_PATHS[8])
+@pytest.mark.parametrize("direction", SGM_PATHS[8])
 def test_each_path_direction_matches_the_loop(small_volume: np.ndarray, direction: tuple[int, int]) -> None:
     p1, p2 = 0.7, 2.5
     fast = classical.sgm_aggregate(small_volume, p1, p2, directions=[direction])
@@ -76,7 +77,7 @@ def test_each_path_direction_matches_the_loop(small_volume: np.ndarray, directio
 @pytest.mark.parametrize("threads", [1, 2, None])
 def test_sum_over_paths_matches_the_loop(small_volume: np.ndarray, paths: int, threads: int | None) -> None:
     p1, p2 = 0.7, 2.5
-    expected = sum(sgm_path_loop(small_volume, p1, p2, *r) for r in classical.SGM_PATHS[paths])
+    expected = sum(sgm_path_loop(small_volume, p1, p2, *r) for r in SGM_PATHS[paths])
     before = torch.get_num_threads()
     fast = classical.sgm_aggregate(small_volume, p1, p2, paths=paths, threads=threads)
     assert torch.get_num_threads() == before
@@ -89,14 +90,14 @@ def test_aggregation_of_lines_and_tall_images_matches_the_loop() -> None:
     rng = np.random.default_rng(4)
     for shape in [(5, 11, 4), (5, 1, 6), (5, 6, 1), (3, 1, 1)]:
         cost = rng.uniform(0.0, 3.0, shape).astype(np.float32)
-        expected = sum(sgm_path_loop(cost, 0.5, 1.5, *r) for r in classical.SGM_PATHS[8])
+        expected = sum(sgm_path_loop(cost, 0.5, 1.5, *r) for r in SGM_PATHS[8])
         np.testing.assert_allclose(classical.sgm_aggregate(cost, 0.5, 1.5), expected, rtol=0, atol=1e-5)
 
 
 def test_images_wider_than_tall_match_the_loop() -> None:
     # the vertical paths finish first: the later steps run on the horizontal and diagonal rows only
     cost = np.random.default_rng(6).uniform(0.0, 3.0, (4, 3, 20)).astype(np.float32)
-    expected = sum(sgm_path_loop(cost, 0.5, 1.5, *r) for r in classical.SGM_PATHS[8])
+    expected = sum(sgm_path_loop(cost, 0.5, 1.5, *r) for r in SGM_PATHS[8])
     np.testing.assert_allclose(classical.sgm_aggregate(cost, 0.5, 1.5), expected, rtol=0, atol=1e-5)
 
 
