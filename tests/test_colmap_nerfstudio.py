@@ -118,7 +118,8 @@ def test_colmap_and_transforms_read_as_the_dvmvs_layout(tmp_path: Path, scene: d
         np.testing.assert_allclose(f.world_T_cam, g.world_T_cam, atol=1e-9)
         np.testing.assert_allclose(f.K, g.K, atol=1e-9)
         assert f.undistort is None
-        np.testing.assert_array_equal(seq.load_image(seq.frames.index(f)), reference.load_image(reference.frames.index(g)))
+        np.testing.assert_array_equal(seq.load_image(seq.frames.index(f)),
+                                      reference.load_image(reference.frames.index(g)))
     if layout == "nerfstudio":  # depth_file_path, millimetres as Nerfstudio's default
         np.testing.assert_allclose(seq.load_depth(2), reference.load_depth(2))
     assert seq.depth_unit_m == 1.0
@@ -309,7 +310,8 @@ def test_malformed_colmap_binary_and_transforms_json_are_one_line_errors(tmp_pat
     assert data  # the good file parsed
 
 
-def test_options_that_do_not_apply_and_pycolmap_missing(tmp_path: Path, scene: dict, monkeypatch) -> None:  # noqa: ANN001
+def test_options_that_do_not_apply_and_pycolmap_missing(tmp_path: Path, scene: dict,
+                                                        monkeypatch) -> None:  # noqa: ANN001
     dvmvs = write_dvmvs(tmp_path / "d", scene)
     _assert_one_line_error(_sequence(dvmvs, tmp_path, "--scale", "2"), "--scale applies to", "colmap")
     _assert_one_line_error(_sequence(dvmvs, tmp_path, "--images", str(dvmvs / "images")), "--images applies to")

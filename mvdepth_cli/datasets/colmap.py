@@ -115,7 +115,8 @@ def median_point_depth(rec) -> float | None:  # noqa: ANN001 - a pycolmap.Recons
             continue
         seen = [xyz[p.point3D_id] for p in image.points2D if p.has_point3D() and p.point3D_id in xyz]
         if seen:
-            depths.append((np.asarray(seen) @ _cam_from_world(image)[:3, :3].T + _cam_from_world(image)[:3, 3])[:, 2])
+            cam_T_world = _cam_from_world(image)
+            depths.append((np.asarray(seen) @ cam_T_world[:3, :3].T + cam_T_world[:3, 3])[:, 2])
     z = np.concatenate(depths) if depths else np.zeros(0)
     z = z[np.isfinite(z) & (z > 0)]
     return float(np.median(z)) if z.size else None

@@ -90,6 +90,58 @@ def _image_path(root: Path, file_path: str) -> Path:
     return path.with_name(path.name + ".png") if not path.suffix and not path.is_file() else path
 
 
+def _entries(top: dict, path: Path) -> list[tuple[str, int, dict]]:
+    """(file_path, index in the file, frame) of every frame, in natural order of file_path."""
+    entries = []
+    for k, frame in enumerate(top["frames"]):
+        where = f"{path}: frame {k}"
+        if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
+            raise MvdepthError(f"{where} has no 'file_path'")
+        if "transform_matrix" not in frame:
+            raise MvdepthError(f"{where} ({frame['file_path']}) has no 'transform_matrix'")
+        entries.append((frame["file_path"], k, frame))
+    return sorted(entries, key=lambda e: natural_key(e[0]))
+
+
+def _pose(frame: dict, where: str, scale: float | None) -> np.ndarray:
+    """The frame's transform_matrix (OpenGL camera-to-world) as OpenCV camera-to-world, in metres."""
+    try:
+        values = np.asarray(frame["transform_matrix"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MvdepthError(f"{where}: transform_matrix is not a 4x4 matrix of numbers") from None
+    world_T_cam = to_opencv_c2w(pose_from_matrix(values.reshape(-1), where), "opengl", "c2w")
+    if scale is not None:
+        world_T_cam[:3, 3] *= scale
+    return world_T_cam
+
+
+def _depth_path(frame: dict, root: Path, where: str) -> Path | None:
+    depth = frame.get("depth_file_path")
+    if not isinstance(depth, str):
+        return None
+    path = root / depth
+    if path.suffix.lower() != ".png":
+        raise MvdepthError(f"{where}: depth_file_path {depth} is not a 16-bit PNG, the depth format read")
+    return path if path.is_file() else None
+
+
+def _notes(path: Path, models: set[str], n_undistorted: int, scale: float | None, frames: list[Frame],
+           skipped: list[str], n_entries: int) -> list[str]:
+    notes = [f"poses: {path.name} (camera-to-world, OpenGL axes)",
+             f"intrinsics: {path.name} ({', '.join(sorted(models)) or 'pinhole'})"]
+    if n_undistorted:
+        notes.append(f"{n_undistorted} distorted camera(s) ({', '.join(sorted(models))}) undistorted to pinhole "
+                     "(same size, focal length and principal point)")
+    notes.append(f"poses scaled by --scale {scale:g} m per unit" if scale is not None else
+                 "poses taken as metres (--scale: metres per unit of the poses)")
+    if skipped:
+        notes.append(f"{len(skipped)} of {n_entries} frames have no image file and are skipped")
+    missing = sum(f.depth_path is None for f in frames)
+    if missing < len(frames) and missing:
+        notes.append(f"{missing} of {len(frames)} frames have no depth file")
+    return notes
+
+
 def read(folder: Path, intrinsics: str | Path | None = None, scale: float | None = None) -> Sequence:
     """Read a folder with a transforms.json (see the module docstring)."""
     if intrinsics is not None:
@@ -101,59 +153,25 @@ def read(folder: Path, intrinsics: str | Path | None = None, scale: float | None
         raise MvdepthError(f"{folder}: no {' or '.join(FILES)}")
     top = _load(path)
     depth_unit = _number({}, top, "depth_unit_scale_factor", str(path)) or DEPTH_UNIT_M
-    entries = []
-    for k, frame in enumerate(top["frames"]):
-        where = f"{path}: frame {k}"
-        if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
-            raise MvdepthError(f"{where} has no 'file_path'")
-        if "transform_matrix" not in frame:
-            raise MvdepthError(f"{where} ({frame['file_path']}) has no 'transform_matrix'")
-        entries.append((frame["file_path"], k, frame))
-    frames, skipped, undistortions = [], [], {}
-    models = set()
-    for file_path, k, frame in sorted(entries, key=lambda e: natural_key(e[0])):
+    entries = _entries(top, path)
+    frames, skipped, models = [], [], set()
+    undistortions: dict[tuple, Undistortion] = {}  # one remap per distinct camera
+    for file_path, k, frame in entries:
         where = f"{path}: frame {k} ({file_path})"
-        try:
-            values = np.asarray(frame["transform_matrix"], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise MvdepthError(f"{where}: transform_matrix is not a 4x4 matrix of numbers") from None
-        gl_T = pose_from_matrix(values.reshape(-1), where)
-        world_T_cam = to_opencv_c2w(gl_T, "opengl", "c2w")
-        if scale is not None:
-            world_T_cam[:3, 3] *= scale
+        world_T_cam = _pose(frame, where, scale)
         image = _image_path(path.parent, file_path)
         if not image.is_file():
             skipped.append(f"{Path(file_path).stem}: image {image} not found")
             continue
         K, size, model, dist = _camera(frame, top, image, where)
         models.add(model)
-        undistortion: Undistortion | None = None
-        if any(dist):
-            key = (tuple(K.reshape(-1)), size, model, dist)
-            if key not in undistortions:
-                undistortions[key] = opencv_undistortion(K, np.asarray(dist), size, fisheye=model == "OPENCV_FISHEYE")
-            undistortion = undistortions[key]
-        depth = frame.get("depth_file_path")
-        depth_path = None
-        if isinstance(depth, str):
-            depth_path = path.parent / depth
-            if depth_path.suffix.lower() != ".png":
-                raise MvdepthError(f"{where}: depth_file_path {depth} is not a 16-bit PNG, the depth format read")
-            depth_path = depth_path if depth_path.is_file() else None
-        frames.append(Frame(name=Path(file_path).stem, image_path=image, depth_path=depth_path,
-                            world_T_cam=world_T_cam, K=K, depth_scale=1.0 / depth_unit, undistort=undistortion))
-    notes = [f"poses: {path.name} (camera-to-world, OpenGL axes)",
-             f"intrinsics: {path.name} ({', '.join(sorted(models)) or 'pinhole'})"]
-    if undistortions:
-        notes.append(f"{len(undistortions)} distorted camera(s) ({', '.join(sorted(models))}) undistorted to pinhole "
-                     "(same size, focal length and principal point)")
-    notes.append(f"poses scaled by --scale {scale:g} m per unit" if scale is not None else
-                 "poses taken as metres (--scale: metres per unit of the poses)")
-    if skipped:
-        notes.append(f"{len(skipped)} of {len(entries)} frames have no image file and are skipped")
-    missing = sum(f.depth_path is None for f in frames)
-    if any(f.depth_path is not None for f in frames) and missing:
-        notes.append(f"{missing} of {len(frames)} frames have no depth file")
+        key = (tuple(K.reshape(-1)), size, model, dist)
+        if any(dist) and key not in undistortions:
+            undistortions[key] = opencv_undistortion(K, np.asarray(dist), size, fisheye=model == "OPENCV_FISHEYE")
+        frames.append(Frame(name=Path(file_path).stem, image_path=image,
+                            depth_path=_depth_path(frame, path.parent, where), world_T_cam=world_T_cam, K=K,
+                            depth_scale=1.0 / depth_unit, undistort=undistortions.get(key)))
+    notes = _notes(path, models, len(undistortions), scale, frames, skipped, len(entries))
     return finish(Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames, skipped=skipped,
                            notes=notes, scale=None if scale is None else {"metres_per_unit": scale,
                                                                           "source": "--scale", "depth_unit": "m"}))
