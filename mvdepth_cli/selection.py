@@ -1,6 +1,7 @@
 """Which earlier frames each frame's cost volume uses.
 
-`select_measurement_frames`: the paper's system (section 5, thresholds of section 6.2).
+`MeasurementSelector` / `select_measurement_frames`: the paper's system (section 5, thresholds of
+section 6.2), one frame at a time / over a whole sequence.
 `protocol_measurement_frames`: the project's accuracy protocol (shared/data/README.md).
 Poses are 4x4 camera-to-world in metres; angles are between optical axes (paper Eq. 4), baselines
 between camera centres (Eq. 5).
@@ -15,48 +16,62 @@ from .errors import MvdepthError
 from .geometry import baseline_m, view_angle_deg
 
 
+class MeasurementSelector:
+    """The paper's measurement-frame selection, one frame at a time (what `sequence` and a streaming
+    caller share): `add(world_T_cam)` gives the new frame's measurement frames (the `n_measurements`
+    most recent before it, most recent first, those nearer than `min_used_baseline_m` left out), then
+    makes it a measurement frame itself when it is the first or its view angle (deg) or baseline (m)
+    to the last one reaches `min_angle_deg` / `min_baseline_m` (>=). Holds only the measurement
+    frames' poses; `keyframes` lists their indices (frames counted from 0 in the order added)."""
+
+    def __init__(self, min_angle_deg: float = 15.0, min_baseline_m: float = 0.3, n_measurements: int = 2,
+                 min_used_baseline_m: float = 0.0) -> None:
+        if n_measurements < 1:
+            raise MvdepthError(f"the number of measurement frames must be at least 1, not {n_measurements}")
+        self.min_angle_deg, self.min_baseline_m = min_angle_deg, min_baseline_m
+        self.n_measurements, self.min_used_baseline_m = n_measurements, min_used_baseline_m
+        self.keyframes: list[int] = []
+        self._key_poses: list[np.ndarray] = []
+        self._n_frames = 0
+
+    def add(self, world_T_cam: np.ndarray) -> list[int]:
+        """The next frame's measurement frames (indices of earlier frames); [] while there is none."""
+        usable: list[int] = []
+        for k in range(len(self.keyframes) - 1, -1, -1):
+            if len(usable) == self.n_measurements:
+                break
+            if baseline_m(self._key_poses[k], world_T_cam) >= self.min_used_baseline_m:
+                usable.append(self.keyframes[k])
+        last = self._key_poses[-1] if self._key_poses else None
+        if last is None or (view_angle_deg(last, world_T_cam) >= self.min_angle_deg
+                            or baseline_m(last, world_T_cam) >= self.min_baseline_m):
+            self.keyframes.append(self._n_frames)
+            self._key_poses.append(world_T_cam)
+        self._n_frames += 1
+        return usable
+
+
 def measurement_keyframes(world_T_cams: Sequence[np.ndarray], min_angle_deg: float = 15.0,
                           min_baseline_m: float = 0.3) -> list[int]:
     """Indices of the measurement frames: frame 0, then each frame whose view angle or baseline to
     the last measurement frame reaches its threshold (>=)."""
-    if len(world_T_cams) == 0:
-        return []
-    keys = [0]
-    for i in range(1, len(world_T_cams)):
-        last = world_T_cams[keys[-1]]
-        if (view_angle_deg(last, world_T_cams[i]) >= min_angle_deg
-                or baseline_m(last, world_T_cams[i]) >= min_baseline_m):
-            keys.append(i)
-    return keys
+    selector = MeasurementSelector(min_angle_deg, min_baseline_m)
+    for world_T_cam in world_T_cams:
+        selector.add(world_T_cam)
+    return selector.keyframes
 
 
 def select_measurement_frames(world_T_cams: Sequence[np.ndarray], min_angle_deg: float = 15.0,
                               min_baseline_m: float = 0.3, n_measurements: int = 2,
                               min_used_baseline_m: float = 0.0) -> list[list[int]]:
     """For every frame, the `n_measurements` most recent measurement frames strictly before it,
-    most recent first (empty for frame 0, which has none yet).
+    most recent first (empty for frame 0, which has none yet): `MeasurementSelector` over all frames.
 
     min_used_baseline_m: leave out measurement frames nearer than this to the frame (e.g. a camera
     still standing where the first frame was); 0 keeps the paper's rule.
     """
-    if n_measurements < 1:
-        raise MvdepthError(f"the number of measurement frames must be at least 1, not {n_measurements}")
-    keys = measurement_keyframes(world_T_cams, min_angle_deg, min_baseline_m)
-    chosen: list[list[int]] = []
-    earlier: list[int] = []  # measurement frames before the current frame, oldest first
-    k = 0
-    for i, world_T_cam in enumerate(world_T_cams):
-        while k < len(keys) and keys[k] < i:
-            earlier.append(keys[k])
-            k += 1
-        usable: list[int] = []
-        for m in reversed(earlier):
-            if len(usable) == n_measurements:
-                break
-            if baseline_m(world_T_cams[m], world_T_cam) >= min_used_baseline_m:
-                usable.append(m)
-        chosen.append(usable)
-    return chosen
+    selector = MeasurementSelector(min_angle_deg, min_baseline_m, n_measurements, min_used_baseline_m)
+    return [selector.add(world_T_cam) for world_T_cam in world_T_cams]
 
 
 def _protocol_pick(centres_n3: np.ndarray, axes_n3: np.ndarray, target: int, min_distance_m: float,

@@ -1,123 +1,24 @@
-"""The streaming parts of `run_sequence`: the frames' inputs read ahead in a background thread
-(`Prefetcher`, at most `QUEUE_SIZE` jobs ahead, each image read once and released after its last
-use), several frames predicted at once (`FrameWorkers`), the frames' outputs written behind in
-another thread (`Writer`, at most `WRITE_QUEUE_SIZE` frames behind), and frames.csv written row by
-row to a temporary file (`StagedCsv`)."""
+"""The streaming part of `run_sequence`: `OrderedExecutor` runs a plan's steps in frame order, with
+the frames' inputs read ahead and their files written behind in two background threads
+(`sequence_threads.Prefetcher`, `Writer`) and several frames predicted at once (`FrameWorkers`,
+sized by `plan_workers`)."""
 from __future__ import annotations
 
-import contextlib
-import csv
-import queue
-import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from .datasets import Sequence
-from .atomic import StagedFile
-from .depth_io import read_exr
-from .errors import MvdepthError, file_error
-from .outputs import output_paths
-
-QUEUE_SIZE = 4  # jobs read ahead of inference
-WRITE_QUEUE_SIZE = 2  # frames whose files may still be being written while the next is inferred
-
-
-@dataclass(frozen=True)
-class Job:
-    """One frame to process: its index, its measurement frames (most recent first), whether its
-    files are complete on disk (then read, not predicted), and the frames whose images it uses."""
-
-    index: int
-    meas: tuple[int, ...]
-    resume: bool
-    needs: tuple[int, ...]
-
-
-@dataclass
-class Loaded:
-    """What a job needs, read ahead: images not sent before, images no later job uses (release),
-    ground-truth depth (m) and, for a resumed frame, its inverse depth (1/m) from the EXR."""
-
-    job: Job
-    images: dict[int, np.ndarray]
-    release: tuple[int, ...]
-    gt_depth: np.ndarray | None
-    inv_depth: np.ndarray | None
-    load_s: float
-
-
-class Prefetcher:
-    """Reads the jobs' inputs in a background thread, at most QUEUE_SIZE jobs ahead of `get`; each
-    image is read once and sent with the first job that uses it."""
-
-    def __init__(self, seq: Sequence, jobs: list[Job], out_dir: Path) -> None:
-        self.seq, self.jobs, self.out_dir = seq, jobs, out_dir
-        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="mvdepth-prefetch", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _image(self, k: int, size: list[tuple[int, int]]) -> np.ndarray:
-        image = self.seq.load_image(k)
-        if not size:
-            size.append(image.shape[:2])
-        elif image.shape[:2] != size[0]:
-            raise file_error(self.seq.frames[k].image_path, f"is {image.shape[1]}x{image.shape[0]} but the "
-                             f"first frame is {size[0][1]}x{size[0][0]}; the frames of a sequence must share a size")
-        return image
-
-    def _run(self) -> None:
-        try:
-            last_use = {k: p for p, job in enumerate(self.jobs) for k in job.needs}
-            held: set[int] = set()
-            size: list[tuple[int, int]] = []
-            for p, job in enumerate(self.jobs):
-                t0 = time.perf_counter()
-                images = {k: self._image(k, size) for k in job.needs if k not in held}
-                held.update(images)
-                release = tuple(k for k in job.needs if last_use[k] == p)
-                held.difference_update(release)
-                inv = read_exr(output_paths(self.out_dir, self.seq.frames[job.index].name)[0]) if job.resume else None
-                gt = self.seq.load_depth(job.index)
-                if not self._put(Loaded(job, images, release, gt, inv, time.perf_counter() - t0)):
-                    return
-        except BaseException as e:  # handed to the consumer, which raises it
-            self._put(e)
-
-    def _put(self, item: object) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def get(self) -> Loaded:
-        """The next job's inputs (blocks until read); re-raises the reader thread's error."""
-        while True:
-            try:
-                item = self._queue.get(timeout=0.5)
-                break
-            except queue.Empty:
-                if not self._thread.is_alive():
-                    raise RuntimeError("the prefetch thread ended early") from None
-        if isinstance(item, BaseException):
-            raise item
-        return item
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
+from .errors import MvdepthError
+from .sequence_plan import Job, Skip
+from .sequence_threads import Loaded, Prefetcher, Writer
 
 
 def plan_workers(device: torch.device, workers: int | None = None) -> tuple[int, int | None]:
@@ -161,74 +62,119 @@ class FrameWorkers:
             torch.set_num_threads(self._torch_threads)
 
 
-class Writer:
-    """Runs write tasks (callables) in order in a background thread, so that encoding and writing a
-    frame's files overlaps the next frame's inference. The first task that fails stops it: its
-    error is raised by the next `submit` or by `finish`, and later tasks are dropped (each task
-    leaves no partial file of its own: the outputs are written atomically)."""
+@dataclass
+class InFlight:
+    """A step between reading and settling: a `Skip`, or a `Job` with its inputs (`item`), its image,
+    the time spent waiting for them (s) and its prediction (`future`; None when resumed). Settling
+    fills `inv_depth` (1/m: predicted, or read from its EXR) and, when predicted, `timings` (ms)."""
 
-    def __init__(self) -> None:
-        self._queue: queue.Queue = queue.Queue(maxsize=WRITE_QUEUE_SIZE)
-        self._error: BaseException | None = None
-        self.failed = False  # a task has raised (stays set once its error was handed on)
-        self.busy_s = 0.0  # time spent in tasks
-        self._thread = threading.Thread(target=self._run, name="mvdepth-writer", daemon=True)
-        self._thread.start()
+    step: Job | Skip
+    item: Loaded | None = None
+    rgb: np.ndarray | None = None
+    future: Future | None = None
+    wait_s: float = 0.0
+    inv_depth: np.ndarray | None = None
+    timings: dict[str, float] | None = None
 
-    def _run(self) -> None:
-        while (task := self._queue.get()) is not None:
-            if self._error is None:
-                t0 = time.perf_counter()
-                try:
-                    task()
-                except BaseException as e:  # raised in the caller's thread
-                    self._error, self.failed = e, True
-                self.busy_s += time.perf_counter() - t0
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-    def submit(self, task: Callable[[], object]) -> None:
-        """Queue `task` (blocks while WRITE_QUEUE_SIZE tasks wait); raises an earlier task's error."""
-        self._raise()
-        self._queue.put(task)
-
-    def _stop(self) -> None:
-        """Let the thread run what is queued, then end it."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join()
-
-    def finish(self) -> None:
-        """Wait for every queued task; raises the first error. The writer cannot be used after."""
-        self._stop()
-        self._raise()
-
-    def abandon(self) -> None:
-        """Drop the tasks not started, wait for the running one, and forget any error."""
-        with contextlib.suppress(queue.Empty):
-            while True:
-                self._queue.get_nowait()
-        self._stop()
-        self._error = None
+    def ready(self) -> bool:
+        return self.future is None or self.future.done()
 
 
-class StagedCsv:
-    """A CSV written row by row to a hidden temporary file beside `path` (`atomic.StagedFile`);
-    `commit` renames it over `path`, `discard` removes it. Write errors name `path`."""
+class FrameSink(Protocol):
+    """What takes the settled frames in frame order (`sequence_record.FrameRecorder`)."""
 
-    def __init__(self, path: Path, header: list[str]) -> None:
-        self._staged = StagedFile(path, text=True)
-        self._writer = csv.writer(self._staged, lineterminator="\n")
-        self.writerow(header)
+    def write_task(self, frame: InFlight) -> Callable[[], None]: ...
+    def record(self, frame: InFlight) -> None: ...
+    def commit(self) -> None: ...
+    def discard(self) -> None: ...
 
-    def writerow(self, row: list[str]) -> None:
-        self._writer.writerow(row)
 
-    def commit(self) -> None:
-        self._staged.commit()
+Predict = Callable[[Job, np.ndarray, list[np.ndarray], "int | None"], tuple[np.ndarray, dict[str, float]]]
 
-    def discard(self) -> None:
-        self._staged.discard()
+
+class OrderedExecutor:
+    """Runs a plan's steps and hands them to a `FrameSink` in frame order.
+
+    `predict(job, ref_rgb, meas_rgbs, threads) -> (inv_depth, timings)` runs on `workers` threads
+    at once (`threads` each; see `plan_workers`); a settled prediction's files go to the writer
+    thread before the sink records it. It owns the frames in flight (at most one more prediction
+    than workers waits), the images still to be used, `max_frames` (stop before predicting one
+    more: the run is then unfinished, as if killed) and the end of a run: on success every file is
+    written before the sink commits; when stopped or on an error the frames settled so far are
+    written (so that a rerun resumes after them) and the sink discards its staged files.
+    """
+
+    def __init__(self, seq: Sequence, steps: tuple[Job | Skip, ...], out_dir: Path, predict: Predict, workers: int,
+                 threads: int | None, max_frames: int | None = None) -> None:
+        self.seq, self.steps, self.out_dir, self.predict = seq, steps, out_dir, predict
+        self.workers, self.threads, self.max_frames = workers, threads, max_frames
+        self.write_s = 0.0  # time the writer spent writing files
+
+    def run(self, sink: FrameSink) -> bool:
+        """Every step, in order, into `sink` -> True; False when `max_frames` stopped the run."""
+        self._writer = Writer()
+        try:
+            complete = self._predict_all(sink)
+            self._writer.finish()  # every frame's files are on disk before frames.csv says they are
+            if complete:
+                sink.commit()
+        except BaseException:
+            self._writer.close_quietly()
+            sink.discard()
+            raise
+        finally:
+            self.write_s = self._writer.busy_s
+        if not complete:
+            sink.discard()
+        return complete
+
+    def _predict_all(self, sink: FrameSink) -> bool:
+        pool = FrameWorkers(self.workers, self.threads)  # torch's threads are set until pool.close()
+        loader = Prefetcher(self.seq, [s for s in self.steps if isinstance(s, Job)], self.out_dir)
+        try:
+            loader.start()
+            return self._feed(sink, loader, pool)
+        finally:  # the one place the pool ends: predictions not started are dropped
+            pool.close()
+            loader.close()
+
+    def _feed(self, sink: FrameSink, loader: Prefetcher, pool: FrameWorkers) -> bool:
+        in_flight: deque[InFlight] = deque()
+        images: dict[int, np.ndarray] = {}  # the images of frames a later job still uses
+        n_submitted, stopped = 0, False
+        for step in self.steps:
+            if isinstance(step, Job) and not step.resume and self.max_frames is not None \
+                    and n_submitted >= self.max_frames:
+                stopped = True
+                break
+            frame = self._start(step, loader, pool, images) if isinstance(step, Job) else InFlight(step)
+            n_submitted += frame.future is not None
+            in_flight.append(frame)
+            # settle what is ready; wait for the oldest prediction once every worker is busy and one
+            # more is queued (so that settling a frame here never leaves a worker idle)
+            while in_flight and (in_flight[0].ready() or sum(f.future is not None for f in in_flight) > self.workers):
+                self._settle(in_flight.popleft(), sink)
+        while in_flight:
+            self._settle(in_flight.popleft(), sink)
+        return not stopped
+
+    def _start(self, job: Job, loader: Prefetcher, pool: FrameWorkers, images: dict[int, np.ndarray]) -> InFlight:
+        t0 = time.perf_counter()
+        item = loader.get()
+        wait_s = time.perf_counter() - t0
+        images.update(item.images)
+        future = None
+        if item.inv_depth is None:
+            future = pool.submit(self.predict, job, images[job.index], [images[m] for m in job.meas], self.threads)
+        frame = InFlight(job, item, images.get(job.index), future, wait_s)
+        for k in item.release:
+            images.pop(k, None)
+        return frame
+
+    def _settle(self, frame: InFlight, sink: FrameSink) -> None:
+        if frame.future is not None:
+            frame.inv_depth, frame.timings = frame.future.result()
+            self._writer.submit(sink.write_task(frame))
+        elif frame.item is not None:
+            frame.inv_depth = frame.item.inv_depth
+        sink.record(frame)
