@@ -2,8 +2,9 @@
 """Each compiled kernel (`mvdepth_cli/_native.c`) against the numpy / torch code that runs without
 it, on the same inputs in the same run: median ms of both and the ratio (numpy / compiled; above 1:
 the C pays). Per frame of `sequence` / `predict` at the output resolution: inverse depth to depth,
-uint16 depth codes, the preview's percentile range and palette levels, the metric sums; and the SGM
-and hybrid-refinement paths at 320x256 (sweep, rows, selection). `speed.py` prints the same table.
+uint16 depth codes, the metric sums; and the SGM and hybrid-refinement paths at 320x256 (sweep,
+rows, selection). `speed.py` prints the same table. (The preview's percentile range and palette
+levels had kernels too; measured 0.9-1.1x and 1.2-1.6x here, they were removed in #16.)
 
     python benchmarks/native_kernels.py [--size 640x480] [--reps 50] [--json FILE]
 """
@@ -19,8 +20,7 @@ import numpy as np
 
 from mvdepth_cli import native
 from mvdepth_cli.classical import sgm_inverse_depth
-from mvdepth_cli.depth_io import depth_to_uint16, inverse_to_depth, preview_levels
-from mvdepth_cli.depth_io import preview as preview_module
+from mvdepth_cli.depth_io import depth_to_uint16, inverse_to_depth
 from mvdepth_cli.geometry import inverse_depth_planes
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.refine import select_in_window, window_planes, window_sgm_aggregate
@@ -51,12 +51,9 @@ def frame_maps(width: int, height: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def frame_kernels(width: int, height: int) -> dict[str, Callable[[], object]]:
     m = frame_maps(width, height)
-    low, high = 0.05, 0.6
     return {
         "inverse_to_depth": lambda: inverse_to_depth(m["inv"]),
         "depth_codes": lambda: depth_to_uint16(m["depth"], 5000.0),
-        "positive_percentiles": lambda: preview_module._positive_range(m["inv"]),
-        "preview_levels": lambda: preview_levels(m["inv"], low, high),
         "metric_sums": lambda: depth_metrics(m["depth"], m["gt"]),
     }
 

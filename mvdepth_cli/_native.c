@@ -661,7 +661,9 @@ static int window_sgm_dispatch(const float *cost, const int *lo, float *total, i
 /* ---------------------------------------------------------------- depth maps -------------- */
 /* One pass each for what numpy does in several (and with one GIL release instead of one per
  * operation, which matters while other threads run Python): `depth_io.inverse_to_depth`,
- * `depth_io.depth_to_uint16`, `depth_io.preview_levels` and the sums of `metrics.depth_metrics`. */
+ * `depth_io.depth_to_uint16` and the sums of `metrics.depth_metrics` (each measured against its
+ * numpy twin by `benchmarks/native_kernels.py`; the preview's levels and percentile range, which
+ * measured 0.9-1.6x, are numpy's alone). */
 
 /* depth = 1 / inv where inv is finite and > 0 and the quotient finite (float32), else 0. */
 HOT static void inverse_to_depth(const float *restrict inv, float *restrict depth, size_t n) {
@@ -689,23 +691,6 @@ HOT static size_t depth_codes(const float *restrict depth, double scale, unsigne
         code[i] = c;
     }
     return unfit;
-}
-
-/* level = min(rint(max(inv - low, 0) * scale), top) (float32, ties to even) where inv is finite
- * and > 0, else top + 1. */
-HOT static void preview_levels(const float *restrict inv, float low, float scale, int top,
-                               unsigned char *restrict level, size_t n) {
-    for (size_t i = 0; i < n; i++) {
-        const float v = inv[i];
-        if (!(isfinite(v) && v > 0.0f)) {
-            level[i] = (unsigned char)(top + 1);
-            continue;
-        }
-        float x = v - low;
-        x = x > 0.0f ? x : 0.0f;
-        x = nearbyintf(x * scale);
-        level[i] = (unsigned char)(x < (float)top ? x : (float)top);
-    }
 }
 
 /* The sums `metrics.depth_metrics` needs, over pixels with min < g < max (finite) and finite
@@ -739,63 +724,6 @@ static void metric_sums(const double *pred, const double *gt, size_t h, size_t w
         for (int k = 0; k < 12; k++) total[k] += row[k];
     }
     for (int k = 0; k < 12; k++) out[k] = total[k];
-}
-
-/* The k-th smallest of v[0..n-1] (k < n), moving it to v[k], smaller ones before, larger after
- * (Hoare's selection, median-of-three pivots). */
-static double select_kth(double *v, size_t n, size_t k) {
-    size_t lo = 0, hi = n - 1;
-    while (hi > lo) {
-        const size_t mid = lo + (hi - lo) / 2;
-        double a = v[lo], b = v[mid], c = v[hi];
-        const double pivot = a < b ? (b < c ? b : (a < c ? c : a)) : (a < c ? a : (b < c ? c : b));
-        size_t i = lo, j = hi;
-        while (i <= j) {
-            while (v[i] < pivot) i++;
-            while (v[j] > pivot) j--;
-            if (i <= j) {
-                const double t = v[i];
-                v[i] = v[j];
-                v[j] = t;
-                i++;
-                if (j == 0) break;
-                j--;
-            }
-        }
-        if (k <= j)
-            hi = j;
-        else if (k >= i)
-            lo = i;
-        else
-            break;
-    }
-    return v[k];
-}
-
-/* np.percentile(values, q) for q in [0, 100] with numpy's default ("linear") method, exactly:
- * virtual index (n - 1) q / 100 between the order statistics a and b, t its fraction; a + (b - a) t,
- * or b - (b - a) (1 - t) from t = 0.5 on. v is reordered. */
-static double percentile_linear(double *v, size_t n, double q) {
-    const double index = (double)(n - 1) * (q / 100.0);
-    if (index >= (double)(n - 1)) return select_kth(v, n, n - 1);
-    const size_t k = (size_t)floor(index);
-    const double t = index - (double)k, a = select_kth(v, n, k);
-    double b = v[k + 1];
-    for (size_t i = k + 2; i < n; i++) b = v[i] < b ? v[i] : b; /* the next order statistic */
-    const double diff = b - a;
-    return t >= 0.5 ? b - diff * (1.0 - t) : a + diff * t;
-}
-
-/* The q_lo and q_hi percentiles of the finite values > 0 of x; returns how many there are
- * (0: out untouched). buf: n doubles. */
-static size_t positive_percentiles(const float *x, size_t n, double q_lo, double q_hi, double *buf, double *out) {
-    size_t m = 0;
-    for (size_t i = 0; i < n; i++)
-        if (isfinite(x[i]) && x[i] > 0.0f) buf[m++] = x[i];
-    if (m == 0) return 0;
-    out[0] = percentile_linear(buf, m, q_lo);
-    out[1] = percentile_linear(buf, m, q_hi);
-    return m;
 }
 
 /* ---------------------------------------------------------------- Python glue -------------- */
@@ -1136,30 +1064,6 @@ static PyObject *py_depth_codes(PyObject *self, PyObject *args) {
     return rc ? NULL : PyLong_FromSize_t(unfit);
 }
 
-static PyObject *py_preview_levels(PyObject *self, PyObject *args) {
-    Py_buffer inv, level;
-    Py_ssize_t n;
-    float low, scale;
-    int top;
-    (void)self;
-    if (!PyArg_ParseTuple(args, "y*w*nffi", &inv, &level, &n, &low, &scale, &top)) return NULL;
-    int rc = 0;
-    if (top < 0 || top > 254) {
-        PyErr_SetString(PyExc_ValueError, "preview_levels: the top level must be 0-254 (top + 1 marks invalid)");
-        rc = -2;
-    } else if (check_counts("preview_levels", n, 0) || check_len(&inv, (size_t)n, 4, "inv") ||
-               check_len(&level, (size_t)n, 1, "level")) {
-        rc = -2;
-    } else {
-        Py_BEGIN_ALLOW_THREADS
-        preview_levels(inv.buf, low, scale, top, level.buf, (size_t)n);
-        Py_END_ALLOW_THREADS
-    }
-    PyBuffer_Release(&inv);
-    PyBuffer_Release(&level);
-    return result(rc);
-}
-
 static PyObject *py_metric_sums(PyObject *self, PyObject *args) {
     Py_buffer pred, gt;
     Py_ssize_t h, w;
@@ -1182,33 +1086,6 @@ static PyObject *py_metric_sums(PyObject *self, PyObject *args) {
                          out[9], out[10], out[11]);
 }
 
-static PyObject *py_positive_percentiles(PyObject *self, PyObject *args) {
-    Py_buffer x;
-    Py_ssize_t n;
-    double q_lo, q_hi, out[2] = {0.0, 0.0};
-    (void)self;
-    if (!PyArg_ParseTuple(args, "y*ndd", &x, &n, &q_lo, &q_hi)) return NULL;
-    size_t m = 0;
-    int rc = 0;
-    double *buf = NULL;
-    if (!(q_lo >= 0.0 && q_lo <= 100.0 && q_hi >= 0.0 && q_hi <= 100.0)) {
-        PyErr_SetString(PyExc_ValueError, "positive_percentiles: percentiles must be 0-100");
-        rc = -2;
-    } else if (check_counts("positive_percentiles", n, 0) || check_len(&x, (size_t)n, 4, "x")) {
-        rc = -2;
-    } else if ((buf = malloc(sizeof(double) * (n > 0 ? (size_t)n : 1))) == NULL) {
-        rc = -1;
-    } else {
-        Py_BEGIN_ALLOW_THREADS
-        m = positive_percentiles(x.buf, (size_t)n, q_lo, q_hi, buf, out);
-        Py_END_ALLOW_THREADS
-    }
-    free(buf);
-    PyBuffer_Release(&x);
-    if (rc) return result(rc);
-    return Py_BuildValue("(ndd)", (Py_ssize_t)m, out[0], out[1]);
-}
-
 static PyMethodDef methods[] = {
     {"sgm_pass", py_sgm_pass, METH_VARARGS,
      "sgm_pass(cost, total, h, w, d, e, p1, p2, backward, mask, accumulate): one raster pass of up to 4 SGM paths"},
@@ -1226,10 +1103,6 @@ static PyMethodDef methods[] = {
      "window_select(total, cost, lo, pos, k, d, p0, p1): refined minimum per pixel window, -1 to keep the prior"},
     {"inverse_to_depth", py_inverse_to_depth, METH_VARARGS, "inverse_to_depth(inv, depth, n): float32 1/inv, 0 invalid"},
     {"depth_codes", py_depth_codes, METH_VARARGS, "depth_codes(depth, code, n, scale) -> unfit: uint16 depth codes"},
-    {"preview_levels", py_preview_levels, METH_VARARGS,
-     "preview_levels(inv, level, n, low, scale, top): uint8 palette levels of inverse depth"},
-    {"positive_percentiles", py_positive_percentiles, METH_VARARGS,
-     "positive_percentiles(x, n, q_lo, q_hi) -> (count, lo, hi): np.percentile of the finite x > 0"},
     {"metric_sums", py_metric_sums, METH_VARARGS,
      "metric_sums(pred, gt, h, w, min, max, cp, delta) -> 12 sums of depth_metrics"},
     {NULL, NULL, 0, NULL},

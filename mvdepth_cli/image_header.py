@@ -5,6 +5,11 @@ writes anything, so that a missing, empty, truncated or mislabelled file is repo
 than hours later. PNG and JPEG headers are parsed (size, bit depth, channels); a PNG without its
 IEND chunk or a JPEG without its end-of-image marker is truncated. Other formats are only checked
 for being a non-empty file here and are fully checked when decoded.
+
+Parsed by hand rather than by Pillow's `Image.open` (not a dependency): Pillow opens a 16-bit RGB
+PNG as 8-bit RGB (its bit depth, which the depth-map check needs, is not in its public API), the
+end-marker check needs the file's tail anyway, and this is 1.5-2.2x faster per header
+(`benchmarks/io_formats.py`).
 """
 from __future__ import annotations
 

@@ -214,16 +214,6 @@ def test_compiled_depth_conversions_equal_numpy_bit_for_bit() -> None:
     for a, b in zip(results[True], results[False]):
         assert np.array_equal(a, b) and np.asarray(a).dtype == np.asarray(b).dtype
     assert results[True][0][0, :5].tolist() == [0.0, 0.0, 0.0, 0.0, 1 / np.float32(3e38)]
-    with native.using(True):
-        kernels = native.kernels()
-    for n in (1, 2, 3, 10, 101, 5000):  # the preview's range: np.percentile's numbers exactly, ties included
-        x = np.round(rng.uniform(-1.0, 3.0, n), 1).astype(np.float32)
-        x[rng.random(n) < 0.1] = np.nan
-        positive = x[np.isfinite(x) & (x > 0)].astype(np.float64)
-        count, lo, hi = kernels.positive_percentiles(x, n, 1.0, 99.0)
-        assert count == positive.size
-        if count:
-            assert [lo, hi] == np.percentile(positive, [1.0, 99.0]).tolist()
     assert results[True][4] > 0  # some depths were too far for uint16 at scale 1e5
 
 

@@ -9,7 +9,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import native
 from ..atomic import write_bytes
 
 
@@ -46,13 +45,9 @@ def _spread(low: float, high: float) -> tuple[float, float]:
 
 
 def _positive_range(inv_hw: np.ndarray) -> tuple[float, float]:
-    """`robust_range(inv, finite & > 0)` of float32 values: by the compiled kernel where it was built
-    (np.percentile's numbers exactly, one selection instead of a sort-based pass)."""
-    kernels = native.kernels()
-    if kernels is None:
-        return robust_range(inv_hw, np.isfinite(inv_hw) & (inv_hw > 0))
-    count, low, high = kernels.positive_percentiles(inv_hw, inv_hw.size, 1.0, 99.0)
-    return _spread(low, high) if count else (0.0, 1.0)
+    """`robust_range(inv, finite & > 0)` of float32 values. No compiled version: one (a selection
+    instead of np.percentile's sort) measured 0.9-1.1x of this at 320x256 and 640x480 (#16)."""
+    return robust_range(inv_hw, np.isfinite(inv_hw) & (inv_hw > 0))
 
 
 # The preview's palette: 255 levels of turbo (near = red, far = blue) and black (invalid) as index 255.
@@ -68,7 +63,9 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
 
 def palette_png(levels_hw: np.ndarray, palette_n3: np.ndarray) -> bytes:
     """An 8-bit palette PNG of uint8 indices into `palette_n3` (<= 256 RGB rows): one byte a pixel,
-    so a third of an RGB PNG's data. Rows use the Sub filter, deflate level 1."""
+    so a third of an RGB PNG's data. Rows use the Sub filter, deflate level 1. Written by hand rather
+    than by Pillow (not a dependency): Pillow's palette PNG at its fastest level is slower and about
+    45 % larger (no row filter), `benchmarks/io_formats.py`."""
     levels = np.asarray(levels_hw, dtype=np.uint8)
     h, w = levels.shape
     rows = np.empty((h, w + 1), np.uint8)
@@ -90,10 +87,7 @@ def preview_levels(inv_depth_hw: np.ndarray, vmin: float | None = None, vmax: fl
     low = float(vmin) if vmin is not None else auto[0]
     high = float(vmax) if vmax is not None else auto[1]
     low32, scale32 = np.float32(low), np.float32((_PREVIEW_LEVELS - 1) / max(high - low, 1e-12))
-    if (kernels := native.kernels()) is not None:  # one pass, the same float32 arithmetic
-        levels = np.empty(inv.shape, np.uint8)
-        kernels.preview_levels(inv, levels, inv.size, float(low32), float(scale32), _PREVIEW_LEVELS - 1)
-        return levels
+    # no compiled version: a one-pass one measured 1.2-1.6x faster, under 0.3 ms a frame (#16)
     valid = np.isfinite(inv) & (inv > 0)
     shifted = np.where(valid, inv, low32) - low32
     np.clip(shifted, 0.0, None, out=shifted)
@@ -109,6 +103,7 @@ def write_preview_png(path: str | Path, inv_depth_hw: np.ndarray, vmin: float | 
     The range defaults to the 1st-99th percentile of the valid (finite, > 0) inverse depths.
 
     A palette PNG of 255 turbo levels and black (`preview_levels`): it reads as RGB everywhere, is a
-    third of an RGB PNG's size and takes ~2 ms instead of ~5 to write at 320x256 (measured here).
+    third of an RGB PNG's size and several times faster to write than OpenCV's RGB PNG
+    (`benchmarks/io_formats.py`).
     """
     write_bytes(path, palette_png(preview_levels(inv_depth_hw, vmin, vmax), _PREVIEW_PALETTE))
