@@ -145,7 +145,7 @@ def _cameras(rec, frames_images: list, root: Path, notes: list[str]) -> dict:  #
         else:
             undistortion = colmap_undistortion(camera)
             out[image.camera_id] = (undistortion.K, undistortion)
-            notes.append(f"COLMAP camera {image.camera_id} ({camera.model.name}: {camera.params_to_string()}) "
+            notes.append(f"COLMAP camera {image.camera_id} ({camera.model.name}: {' '.join(f'{v:.6g}' for v in camera.params)}) "
                          "undistorted to pinhole (same size, focal length and principal point)")
     return out
 
