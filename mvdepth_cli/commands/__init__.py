@@ -3,13 +3,6 @@ from __future__ import annotations
 
 import click
 
-COMMANDS: list[click.Command] = []
+from . import average, eval, predict, sequence, train
 
-for _name in ("predict", "sequence", "eval", "train", "average"):
-    try:
-        _mod = __import__(f"{__name__}.{_name}", fromlist=["command"])
-    except ModuleNotFoundError as _e:  # a subcommand not written yet
-        if _e.name != f"{__name__}.{_name}":
-            raise
-        continue
-    COMMANDS.append(_mod.command)
+COMMANDS: list[click.Command] = [predict.command, sequence.command, eval.command, train.command, average.command]
