@@ -207,9 +207,10 @@ def save_model(path: str | Path, model: MVDepthNet, settings: ModelSettings) -> 
 def average_models(paths: Sequence[str | Path]) -> tuple[MVDepthNet, ModelSettings]:
     """The mean of several checkpoints' weights (BatchNorm statistics included) -> (model, settings).
 
-    Averaging the checkpoints along the end of one training run (stochastic weight averaging)
-    gives a model better than any one of them at no cost at run time. All must share their
-    settings (network width, planes, depth range, size, pre-processing).
+    Averaging the checkpoints along the end of one training run (stochastic weight averaging) often
+    gives a model as good as the best of them or better, at no cost at run time, though not always
+    (MODEL_CARD.md: compare on generated scenes before choosing). All must share their settings
+    (network width, planes, depth range, size, pre-processing).
     """
     if len(paths) < 2:
         raise MvdepthError(f"need at least two checkpoints to average, got {len(paths)}")
