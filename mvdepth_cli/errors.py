@@ -18,6 +18,17 @@ class MvdepthWarning(UserWarning):
     """Something the user should know (a conversion, a suspicious pose, an unobservable depth); the CLI prints one line."""
 
 
+class NoBaselineWarning(MvdepthWarning):
+    """The measurement cameras sit where the reference camera is: depth is unobservable. Given per
+    prediction by `Predictor.cost_volume`; `predict` and `sequence` check the poses once themselves
+    and ignore this one by its class."""
+
+
+class DepthPngRangeWarning(MvdepthWarning):
+    """Valid depths that a uint16 depth PNG cannot hold at the depth scale were written as 0 (the EXR
+    keeps them)."""
+
+
 def one_line(e: BaseException) -> str:
     """An exception's text on one line (a library's messages may span several); its type when empty."""
     return " ".join(str(e).split()) or type(e).__name__

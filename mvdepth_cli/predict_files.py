@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .depth_io import read_rgb
-from .errors import MvdepthError, MvdepthWarning, file_error
+from .errors import DepthPngRangeWarning, MvdepthError, MvdepthWarning, NoBaselineWarning, file_error
 from .outputs import FrameOutputs, ensure_out_dir, png_range_note, write_frame_outputs
 from .parsers import pose_file_has_quaternions, read_intrinsics, read_poses
 from .predictor import DEFAULT_METHOD, Predictor
@@ -92,7 +92,7 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
             warnings.warn(message, MvdepthWarning, stacklevel=2)
     with warnings.catch_warnings():
         # the Predictor's own no-baseline warning repeats the pose-file check above
-        warnings.filterwarnings("ignore", message=".*no baseline.*", category=MvdepthWarning)
+        warnings.simplefilter("ignore", NoBaselineWarning)
         inv = predictor.predict(images[0], images[1:], Ks if len(set(map(id, Ks))) > 1 else Ks[0],
                                 world_T_cams[0], world_T_cams[1:])
     if message := check_depth_range(inv, s.min_depth, s.max_depth, paths[0]):
@@ -101,5 +101,5 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
     outputs = write_frame_outputs(out_dir, paths[0].stem, inv, depth_scale)
     if outputs.n_clipped:
         warnings.warn(f"{outputs.depth_png}: {outputs.n_clipped} pixels have depths {png_range_note(depth_scale)} "
-                      "and were written as 0 (invalid); the EXR keeps them", MvdepthWarning, stacklevel=2)
+                      "and were written as 0 (invalid); the EXR keeps them", DepthPngRangeWarning, stacklevel=2)
     return PredictResult(inv, outputs, dict(predictor.last_timings))

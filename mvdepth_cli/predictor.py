@@ -16,7 +16,7 @@ import torch
 
 from .checkpoint import ModelSettings, load_model
 from .cost_volume import cost_volume_fast, cost_volume_torch
-from .errors import MvdepthError, MvdepthWarning
+from .errors import MvdepthError, NoBaselineWarning
 from .geometry import baseline_m, inverse_depth_planes, is_rotation
 from .hardware import PRECISIONS, resolve_precision
 from .inference import InferenceNetwork, optimize_for_inference
@@ -131,7 +131,7 @@ class Predictor:
         Ks, poses = self._inputs(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws)
         if max(baseline_m(poses[0], T) for T in poses[1:]) < MIN_BASELINE_M:
             warnings.warn("the measurement cameras sit where the reference camera is (no baseline): depth is "
-                          "unobservable and the result is a guess", MvdepthWarning, stacklevel=3)
+                          "unobservable and the result is a guess", NoBaselineWarning, stacklevel=3)
         w, h = self.net_width, self.net_height
         imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, self.settings.sampling)
         if self.device.type == "cuda":

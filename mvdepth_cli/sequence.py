@@ -38,7 +38,7 @@ from tqdm import tqdm
 from .atomic import write_text
 from .datasets import Sequence, open_sequence
 from .depth_io import ConversionWarning
-from .errors import MvdepthWarning
+from .errors import DepthPngRangeWarning, MvdepthWarning, NoBaselineWarning
 from .geometry import to_opencv_c2w
 from .outputs import ensure_out_dir, folder_lock, png_range_note
 from .predictor import Predictor
@@ -190,7 +190,7 @@ def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfi
         recorder = FrameRecorder(seq, plan, config, out, near_m, far_m, on_frame=lambda: bar.update(1))
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=ConversionWarning)
-            warnings.filterwarnings("ignore", message=".*no baseline.*", category=MvdepthWarning)
+            warnings.simplefilter("ignore", NoBaselineWarning)  # the plan names frames without a baseline
             complete = executor.run(recorder)
     return recorder, complete, executor.write_s
 
@@ -210,4 +210,4 @@ def _warn_after(out: Path, recorder: FrameRecorder, n_jobs: int, depth_scale: fl
                       stacklevel=3)
     if n_clipped_frames := len(recorder.clipped):
         warnings.warn(f"{out}: {n_clipped_frames} depth PNGs have pixels with depths {png_range_note(depth_scale)}, "
-                      "written as 0 (invalid); the EXRs keep them", MvdepthWarning, stacklevel=3)
+                      "written as 0 (invalid); the EXRs keep them", DepthPngRangeWarning, stacklevel=3)

@@ -178,7 +178,7 @@ def test_metrics_are_those_of_the_written_depth_against_ground_truth(reference, 
     assert mean_of_rows(table) == expected
 
 
-@pytest.mark.filterwarnings("ignore:.*outside what a uint16 PNG holds")
+@pytest.mark.filterwarnings("ignore::mvdepth_cli.errors.DepthPngRangeWarning")
 def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path, weights: Path,
                                                      tmp_path: Path) -> None:
     out = tmp_path / "out"
@@ -473,7 +473,7 @@ def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> 
     assert LOCK_NAME not in os.listdir(out)
 
 
-@pytest.mark.filterwarnings("ignore:.*outside what a uint16 PNG holds")  # planesweep's far outliers
+@pytest.mark.filterwarnings("ignore::mvdepth_cli.errors.DepthPngRangeWarning")  # planesweep's far outliers
 def test_resume_reuses_a_frame_only_when_everything_that_made_it_is_the_same(tmp_path) -> None:
     from mvdepth_cli.sequence import run_sequence
 
