@@ -118,7 +118,7 @@ def cost_volume_fast(
     if kernel is not None and (h + 3) * (w + 3) * 4 < 2**31:  # the kernel's tap offsets are 32-bit
         run_native = partial(_cost_native, kernel, ref_hw3, meas_list_hw3, homs_list_d33, cost, planes_last, workers)
         # planes-last, the kernel writes the network's layout directly where OpenCV needs a transposing
-        # copy after it (1.4x slower on a Zen 2 EPYC): no contest, and nothing measured
+        # copy after it: no contest, and nothing measured
         path = "native" if planes_last else \
             cost_path((h, w, n_planes, len(meas_list_hw3), workers), run_native, run_opencv)
         (run_native if path == "native" else run_opencv)()
@@ -137,9 +137,9 @@ def cost_path(key: tuple, run_native: Callable[[], None], run_opencv: Callable[[
     faster by more than `FALLBACK_MARGIN` the first time a volume of this `key` was made in this process (both run on
     that call and fill the same output; their numbers agree to float32 rounding, not bit for bit,
     so near-ties keep the kernel and a machine keeps giving the same files). The kernel can lose on
-    CPUs without AVX-512 (measured on a Zen 2 EPYC: 28.6 against 27.4 ms for a (D, H, W) volume at
-    320x256; planes-last, the network's layout, is not measured: 7.6 against 10.6 ms at 160x128).
-    MVDEPTH_COST_PATH=native|opencv skips the measurement."""
+    CPUs without AVX-512 (`benchmarks/speed.py` prints both paths' (D, H, W) volume at 320x256);
+    planes-last, the network's layout, is not measured. MVDEPTH_COST_PATH=native|opencv skips the
+    measurement."""
     forced = os.environ.get("MVDEPTH_COST_PATH", "auto").strip().lower()
     if forced in ("native", "opencv"):
         return forced
@@ -305,7 +305,7 @@ def cost_volume_torch(
 def planes_last_copy(cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
     """(D, H, W) float32 -> a (H, W, D) copy: the memory layout of a channels_last network input.
 
-    Rows are split over `threads` (None = `cv2.getNumThreads()`); ~2x faster than torch's transposing copy.
+    Rows are split over `threads` (None = `cv2.getNumThreads()`); faster than torch's transposing copy.
     """
     d, h, w = cost_dhw.shape
     cost_dhw = np.ascontiguousarray(cost_dhw, dtype=np.float32)

@@ -63,7 +63,7 @@ def _pixel_rows(cost_dhw: np.ndarray) -> np.ndarray:
     a column of +inf (see `_sweep`)."""
     d, h, w = cost_dhw.shape
     cost_pe = np.empty((h * w, d + 1), np.float32)
-    cost_pe[:, :d] = cost_dhw.reshape(d, h * w).T  # numpy's strided copy is the fastest here (~5 ms)
+    cost_pe[:, :d] = cost_dhw.reshape(d, h * w).T  # numpy's strided copy: faster here than torch's or OpenCV's
     cost_pe[:, d] = np.inf
     return cost_pe
 
