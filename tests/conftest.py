@@ -55,15 +55,17 @@ def write_scene(folder: Path, scene, stem: str = "ref") -> dict:
     return {"images": paths, "poses": pose_file, "K": k_file}
 
 
-def assert_one_line_error(result, *needles: object) -> str:
+def assert_one_line_error(result, *needles: object, alone: bool = False) -> str:
     """A CLI result (`CliRunner().invoke`) that failed as the tool should: exit code non-zero, no
-    traceback, exactly one `Error:` line (warnings may come before it) holding every needle. Returns it."""
+    traceback, exactly one `Error:` line holding every needle (warnings may come before it, unless
+    `alone`: then the output is that line and nothing else). Returns the line."""
     assert result.exit_code != 0, result.output
     assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
     text = result.output
     assert "Traceback" not in text
     lines = [ln for ln in text.splitlines() if ln.startswith("Error")]
     assert len(lines) == 1, text
+    assert not alone or text.strip() == lines[0], text
     for needle in needles:
         assert str(needle) in lines[0], (needle, lines[0])
     return lines[0]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import assert_one_line_error
 from mvdepth_cli import depth_io
 from mvdepth_cli.cli import cli
 from mvdepth_cli.errors import MvdepthError, MvdepthWarning
@@ -18,15 +19,6 @@ from mvdepth_cli.metrics import SUMMARY_KEYS
 
 def _run(*args: str | Path):
     return CliRunner().invoke(cli, ["eval", *map(str, args)])
-
-
-def _assert_one_line_error(result, *fragments: str) -> None:
-    assert result.exit_code != 0
-    assert "Traceback" not in result.output
-    lines = result.output.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: "), result.output
-    for fragment in fragments:
-        assert fragment in lines[0]
 
 
 def _gt_png(path: Path, depth_m: np.ndarray, scale: float = 1000.0) -> Path:
@@ -144,7 +136,7 @@ def test_prediction_resized_to_gt_or_reverse(tmp_path: Path) -> None:
 def test_aspect_mismatch_one_line_error(tmp_path: Path) -> None:
     gt = _gt_png(tmp_path / "g.png", np.full((480, 640), 2.0))
     pred = _inv_exr(tmp_path / "s.invdepth.exr", np.full((256, 320), 2.0))
-    _assert_one_line_error(_run(pred, gt, "--gt-scale", 1000), str(pred), "aspect ratio", "320x256")
+    assert_one_line_error(_run(pred, gt, "--gt-scale", 1000), str(pred), "aspect ratio", "320x256", alone=True)
     result = _run(pred, gt, "--gt-scale", 1000, "--any-aspect", "--resize", "gt-to-pred")
     assert result.exit_code == 0, result.output
 
@@ -153,10 +145,10 @@ def test_empty_folder_one_line_error(tmp_path: Path) -> None:
     pred, gt = tmp_path / "pred", tmp_path / "gt"
     pred.mkdir(), gt.mkdir()
     _gt_png(gt / "a.png", np.ones((2, 2)))
-    _assert_one_line_error(_run(pred, gt), str(pred), "no prediction files")
+    assert_one_line_error(_run(pred, gt), str(pred), "no prediction files", alone=True)
     _inv_exr(pred / "a.invdepth.exr", np.ones((2, 2)))
     (gt / "a.png").unlink()
-    _assert_one_line_error(_run(pred, gt), str(gt), "no ground-truth")
+    assert_one_line_error(_run(pred, gt), str(gt), "no ground-truth", alone=True)
 
 
 def test_no_match_and_missing_and_file_vs_folder(tmp_path: Path) -> None:
@@ -164,9 +156,9 @@ def test_no_match_and_missing_and_file_vs_folder(tmp_path: Path) -> None:
     pred.mkdir(), gt.mkdir()
     _inv_exr(pred / "a.invdepth.exr", np.ones((2, 2)))
     _gt_png(gt / "b.png", np.ones((2, 2)))
-    _assert_one_line_error(_run(pred, gt), "no prediction matches")
-    _assert_one_line_error(_run(tmp_path / "nope", gt), "nope", "no such file")
-    _assert_one_line_error(_run(pred / "a.invdepth.exr", gt), "two files or two folders")
+    assert_one_line_error(_run(pred, gt), "no prediction matches", alone=True)
+    assert_one_line_error(_run(tmp_path / "nope", gt), "nope", "no such file", alone=True)
+    assert_one_line_error(_run(pred / "a.invdepth.exr", gt), "two files or two folders", alone=True)
 
 
 @pytest.mark.parametrize("bad_name, content", [
@@ -179,23 +171,23 @@ def test_unreadable_file_one_line_error(tmp_path: Path, bad_name: str, content: 
         _gt_png(gt / f"{key}.png", np.ones((2, 2)))
     _inv_exr(pred / "a.invdepth.exr", np.ones((2, 2)))
     (pred / bad_name).write_bytes(content)
-    _assert_one_line_error(_run(pred, gt), str(pred / bad_name))
+    assert_one_line_error(_run(pred, gt), str(pred / bad_name), alone=True)
 
 
 def test_gt_depth_png_of_wrong_bit_depth(tmp_path: Path) -> None:
     gt = tmp_path / "g.png"
     depth_io.write_png_rgb(gt, np.full((2, 2, 3), 9, np.uint8))
     pred = _inv_exr(tmp_path / "s.invdepth.exr", np.ones((2, 2)))
-    _assert_one_line_error(_run(pred, gt), str(gt), "16-bit")
+    assert_one_line_error(_run(pred, gt), str(gt), "16-bit", alone=True)
 
 
 def test_plain_exr_needs_kind_and_unwritable_json(tmp_path: Path) -> None:
     gt = _gt_png(tmp_path / "g.png", np.ones((2, 2)))
     pred = _inv_exr(tmp_path / "plain.exr", np.ones((2, 2)))
-    _assert_one_line_error(_run(pred, gt), "cannot tell depth from inverse depth")
+    assert_one_line_error(_run(pred, gt), "cannot tell depth from inverse depth", alone=True)
     assert _run(pred, gt, "--pred-kind", "invdepth", "--gt-scale", 1000).exit_code == 0
     out = tmp_path / "missing" / "m.json"
-    _assert_one_line_error(_run(pred, gt, "--pred-kind", "invdepth", "--json", out), str(out), "cannot write")
+    assert_one_line_error(_run(pred, gt, "--pred-kind", "invdepth", "--json", out), str(out), "cannot write", alone=True)
 
 
 def test_no_scorable_pixel_in_any_frame_is_an_error(tmp_path: Path) -> None:
@@ -260,10 +252,10 @@ def test_eval_warns_when_the_ground_truth_scale_looks_wrong(tmp_path: Path, writ
 
 def test_eval_scale_hint_where_nothing_could_be_scored(tmp_path: Path) -> None:
     pred, gt = _room(tmp_path, 1000.0)  # millimetre PNG read as 1 code per metre: 1000-4000 m, none scored
-    _assert_one_line_error(_run(pred, gt, "--gt-scale", 1), "no pixel could be scored", "--gt-scale 1000 would fit")
+    assert_one_line_error(_run(pred, gt, "--gt-scale", 1), "no pixel could be scored", "--gt-scale 1000 would fit", alone=True)
     (tmp_path / "exr").mkdir()
     pred, gt = _room(tmp_path / "exr", 1000.0, ".exr")  # EXR in millimetres
-    _assert_one_line_error(_run(pred, gt), "--gt-scale applies to PNG", "divide it by 1000")
+    assert_one_line_error(_run(pred, gt), "--gt-scale applies to PNG", "divide it by 1000", alone=True)
 
 
 def test_eval_no_scale_warning_off_the_factors() -> None:

@@ -28,7 +28,7 @@ from mvdepth_cli.pointcloud import PlyStream, frame_points, world_points
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.sequence import RUN_STATE, Job, Prefetcher, mean_of_rows, remove_stale_temps, run_sequence
 
-from conftest import textured_image
+from conftest import assert_one_line_error, textured_image
 
 W, H = 128, 96  # the tiny model's network size: no resizing
 K = make_K(0.8 * W, 0.8 * W, W / 2 - 0.5, H / 2 - 0.5)
@@ -405,37 +405,27 @@ def test_tum_frames_without_pose_are_counted_and_listed(hand_folder: Path, weigh
     assert summary["metrics"] is None
 
 
-def _assert_one_line_error(result, *needles: str) -> None:
-    assert result.exit_code != 0
-    text = result.output.strip()
-    assert "Traceback" not in text
-    lines = [ln for ln in text.splitlines() if ln.startswith("Error")]
-    assert len(lines) == 1, text
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-
-
 def test_bad_folders_give_one_line_errors(hand_folder: Path, tmp_path: Path, weights: Path) -> None:
     images = tmp_path / "images_only"
     images.mkdir()
     for k in range(3):
         cv2.imwrite(str(images / f"{k}.png"), textured_image(H, W, seed=k))
     out = tmp_path / "out"
-    _assert_one_line_error(invoke("sequence", images, "--out", out), "no poses")
+    assert_one_line_error(invoke("sequence", images, "--out", out), "no poses")
     (images / "poses.txt").write_text("\n".join(" ".join(["0"] * 3 + ["0", "0", "0", "1"]) for _ in range(2)) + "\n")
     (images / "K.txt").write_text("100 100 63.5 47.5\n")
-    _assert_one_line_error(invoke("sequence", images, "--out", out), "poses.txt", "2 poses but 3 images")
+    assert_one_line_error(invoke("sequence", images, "--out", out), "poses.txt", "2 poses but 3 images")
     unknown = tmp_path / "unknown"
     unknown.mkdir()
     (unknown / "notes.txt").write_text("hello\n")
-    _assert_one_line_error(invoke("sequence", unknown, "--out", out), "unknown layout")
-    _assert_one_line_error(invoke("sequence", tmp_path / "missing", "--out", out), "not found")
-    _assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--format", "tum"), "rgb.txt")
+    assert_one_line_error(invoke("sequence", unknown, "--out", out), "unknown layout")
+    assert_one_line_error(invoke("sequence", tmp_path / "missing", "--out", out), "not found")
+    assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--format", "tum"), "rgb.txt")
     assert not out.exists()  # nothing written before the input is known to be good
     # a frame of another size is found by the reading thread and reported the same way
     odd = write_dvmvs(tmp_path / "odd", hand_path()[:4])
     cv2.imwrite(str(odd / "images" / "00003.png"), textured_image(H // 2, W // 2))
-    _assert_one_line_error(invoke("sequence", odd, "--out", out, "--weights", weights), "00003.png", "64x48")
+    assert_one_line_error(invoke("sequence", odd, "--out", out, "--weights", weights), "00003.png", "64x48")
 
 
 def test_summary_names_the_default_method_and_the_precision_chosen(reference) -> None:
@@ -452,7 +442,7 @@ def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> 
     out = tmp_path / "out"
     out.mkdir()
     with folder_lock(out):  # what a run in another process holds while it writes
-        _assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--method", "planesweep"),
+        assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--method", "planesweep"),
                                str(out), "another mvdepth run is writing into this folder")
         assert sorted(os.listdir(out)) == [LOCK_NAME]  # the refused run wrote nothing
     assert os.listdir(out) == []  # the lock file goes with the lock
@@ -463,7 +453,7 @@ def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> 
                                "time.sleep(60)", str(out)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        _assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--method", "planesweep"),
+        assert_one_line_error(invoke("sequence", hand_folder, "--out", out, "--method", "planesweep"),
                                "another mvdepth run")
     finally:
         holder.kill()
