@@ -11,7 +11,7 @@ from mvdepth_cli.depth_io import read_pfm
 from mvdepth_cli.errors import MvdepthError
 from mvdepth_cli.metrics import cp_off_edges, depth_edge_mask, mean_metrics
 from mvdepth_cli.protocol import View, score_frame
-from mvdepth_cli.synthetic import SceneGenerator
+from mvdepth_cli.synthetic import SceneGenerator, SyntheticSample
 from mvdepth_cli.training.data import SampleConfig, make_training_tensors
 from mvdepth_cli.training.sources import SyntheticSource
 
@@ -58,6 +58,24 @@ def test_clean_scenes_share_scene_and_cameras_but_not_sensor_effects() -> None:
     # no noise: rendering the same seed twice clean is identical, and flat regions have no grain
     again = SceneGenerator(height=48, width=64, n_meas=(2, 2), clean=True).sample(10_000_123)
     np.testing.assert_array_equal(clean.ref_rgb, again.ref_rgb)
+
+
+def test_light_sensor_lies_between_ordinary_and_clean() -> None:
+    """sensor=0.3: the same scene and cameras; its images differ less from the clean ones than the
+    ordinary ones do, and sensor=1 is the ordinary rendering exactly."""
+    kw = dict(height=48, width=64, n_meas=(2, 2))
+    seed = 10_000_124
+    noisy, clean = SceneGenerator(**kw).sample(seed), SceneGenerator(**kw, clean=True).sample(seed)
+    light = SceneGenerator(**kw, sensor=0.3).sample(seed)
+    np.testing.assert_array_equal(light.depth_m, clean.depth_m)
+    np.testing.assert_array_equal(SceneGenerator(**kw, sensor=1.0).sample(seed).ref_rgb, noisy.ref_rgb)
+
+    def gap(a: SyntheticSample) -> float:
+        return float(np.mean([np.abs(x.astype(float) - y).mean()
+                              for x, y in zip([a.ref_rgb, *a.meas_rgbs], [clean.ref_rgb, *clean.meas_rgbs])]))
+    assert 0.0 < gap(light) < gap(noisy)
+    with pytest.raises(ValueError, match="sensor"):
+        SceneGenerator(**kw, sensor=1.5)
 
 
 def test_clean_share_of_a_synthetic_source_and_no_photometric_augmentation_for_clean_samples() -> None:

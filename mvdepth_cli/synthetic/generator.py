@@ -49,23 +49,29 @@ class SceneGenerator:
     are mip-mapped by footprint already and 2 costs about 4x (see benchmarks/synthetic_speed.py).
     `meas_depth` also returns the measurement frames' depth maps. `clean` renders the same scenes
     and cameras (same seeds) without sensor noise, blur, vignetting or exposure change between frames:
-    the photometry classical matching is at its best on. The texture bank is built once from
+    the photometry classical matching is at its best on. `sensor` in (0, 1) scales those effects
+    (noise sigmas, blur sigma, vignetting, the between-frame gain ratios in log) for photometry
+    between the two; 1 = ordinary, and `clean` wins over it. The texture bank is built once from
     `texture_seed`; a sample depends only on (seed, settings, device).
     """
 
     def __init__(
         self, height: int = 256, width: int = 320, n_meas: tuple[int, int] = (1, 2), device: str = "cpu",
         supersample: int = 1, texture_seed: int = 0, meas_depth: bool = False, clean: bool = False,
+        sensor: float = 1.0,
     ) -> None:
         if not (1 <= n_meas[0] <= n_meas[1]):
             raise ValueError(f"n_meas must be (min, max) with 1 <= min <= max, got {n_meas}")
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
+        if not 0.0 <= sensor <= 1.0:
+            raise ValueError(f"sensor must be in [0, 1], got {sensor}")
         self.height, self.width, self.n_meas = height, width, n_meas
         self.device = torch.device(device)
         self.supersample = supersample
         self.meas_depth = meas_depth
         self.clean = clean
+        self.sensor = sensor
         self.bank = TextureBank(seed=texture_seed, device=self.device)
         yy = (torch.arange(height, dtype=torch.float32, device=self.device) - (height - 1) / 2) / (height / 2)
         xx = (torch.arange(width, dtype=torch.float32, device=self.device) - (width - 1) / 2) / (width / 2)
@@ -100,6 +106,9 @@ class SceneGenerator:
         if self.clean:  # drawn all the same, so that the scene and cameras stay those of the seed
             photo = [replace(p, gain_3=photo[0].gain_3, blur_px=0.0, read_noise=0.0, shot_noise=0.0) for p in photo]
             vignette = 0.0
+        elif self.sensor < 1.0:
+            photo = [_weakened(p, photo[0].gain_3, self.sensor) for p in photo]
+            vignette *= self.sensor
 
         st = SceneTensors.from_scene(scene, self.device)
         K_ss = _supersampled_K(K, s)
@@ -157,6 +166,13 @@ def _camera_response(rng: np.random.Generator, n_frames: int) -> list[_Photometr
         blur = float(rng.uniform(0.0, 0.9)) if rng.random() < 0.7 else 0.0
         out.append(_Photometric(gain, blur, read0 * rng.uniform(0.8, 1.25), float(rng.uniform(0.0, 0.02)), target))
     return out
+
+
+def _weakened(p: _Photometric, ref_gain_3: np.ndarray, strength: float) -> _Photometric:
+    """`p` with its noise and blur sigmas and its gain ratio to the reference (in log) scaled by `strength`."""
+    gain_3 = ref_gain_3 * (p.gain_3 / ref_gain_3) ** strength
+    return replace(p, gain_3=gain_3, blur_px=p.blur_px * strength, read_noise=p.read_noise * strength,
+                   shot_noise=p.shot_noise * strength)
 
 
 def _expose(radiance_3hw: torch.Tensor, exposure: float, p: _Photometric, vignette_hw: torch.Tensor, gen: torch.Generator) -> np.ndarray:
