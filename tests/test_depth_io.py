@@ -87,18 +87,21 @@ def test_exr_round_trip_and_channels(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("shape, channel", [((3, 4), "Y"), ((256, 320), "Y"), ((1, 1), "Y"), ((7, 301), "depth")])
-def test_exr_bytes_are_what_the_openexr_library_writes(tmp_path: Path, shape: tuple[int, int], channel: str) -> None:
+def test_write_exr_is_one_uncompressed_float_channel(tmp_path: Path, shape: tuple[int, int], channel: str) -> None:
     import OpenEXR
 
     pixels = np.random.default_rng(0).normal(size=shape).astype(np.float32)
     pixels.flat[0], pixels.flat[-1] = np.nan, np.inf
-    header = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with OpenEXR.File(header, {channel: pixels}) as exr:
-        exr.write(str(tmp_path / "library.exr"))
-    assert depth_io.exr_bytes(pixels, channel) == (tmp_path / "library.exr").read_bytes()
-    assert depth_io.exr_bytes(pixels.astype(np.float64)[:, ::1], channel) == depth_io.exr_bytes(pixels, channel)
+    path = tmp_path / "a.exr"
+    depth_io.write_exr(path, pixels.astype(np.float64), channel)  # float64 in, float32 out
+    with OpenEXR.File(str(path)) as exr:  # the header is the file's: read it while it is open
+        header = exr.header()
+        assert header["compression"] == OpenEXR.NO_COMPRESSION and header["type"] == OpenEXR.scanlineimage
+        assert [c.name for c in header["channels"]] == [channel]
+    assert np.array_equal(depth_io.read_exr(path, channel), pixels, equal_nan=True)
     with pytest.raises(ValueError, match="empty"):
-        depth_io.exr_bytes(np.zeros((0, 4), np.float32))
+        depth_io.write_exr(tmp_path / "b.exr", np.zeros((0, 4), np.float32))
+    assert os.listdir(tmp_path) == ["a.exr"]
 
 
 def test_read_exr_corrupt(tmp_path: Path) -> None:

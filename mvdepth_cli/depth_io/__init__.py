@@ -15,13 +15,13 @@ from ..atomic import FILE_MODE, atomic_path, write_bytes, write_text
 from . import images as _images
 from .depth import (DEPTH_PNG_MAX, depth_to_uint16, inverse_to_depth, prediction_kind, read_depth, read_depth_png,
                     read_npy, read_pfm, read_prediction, resize_nearest, write_depth_png, write_npy)
-from .exr import exr_bytes, read_exr, write_exr
+from .exr import read_exr, write_exr
 from .images import EXIF_ORIENTATIONS, ConversionWarning, read_rgb, write_png_rgb
 from .ply import PlyStream, ply_header, ply_vertices, write_ply
 from .preview import colorize, palette_png, preview_levels, robust_range, write_preview_png
 
 __all__ = ["DEPTH_PNG_MAX", "EXIF_ORIENTATIONS", "FILE_MODE", "ConversionWarning", "PlyStream", "atomic_path",
-           "colorize", "depth_to_uint16", "exr_bytes", "inverse_to_depth", "palette_png", "ply_header",
+           "colorize", "depth_to_uint16", "inverse_to_depth", "palette_png", "ply_header",
            "ply_vertices", "prediction_kind", "preview_levels", "read_depth", "read_depth_png", "read_exr",
            "read_npy", "read_pfm", "read_prediction", "read_rgb", "resize_nearest", "robust_range", "write_bytes",
            "write_depth_png", "write_exr", "write_npy", "write_ply", "write_png_rgb", "write_preview_png",

@@ -1,66 +1,38 @@
-"""OpenEXR files: one float32 channel written by `exr_bytes` (byte for byte what the OpenEXR library
-writes for it, tested), read through the OpenEXR package (3.x API; OpenCV 5 from PyPI has no EXR codec).
+"""OpenEXR files through the OpenEXR package (3.x API; OpenCV 5 from PyPI has no EXR codec): one
+float32 channel written uncompressed, any channel read.
+
+The library writes them: a hand encoder of the same bytes (shipped until #16) was 0-0.7 ms a frame
+faster at 320x256-640x480 (1.0-1.6x over runs), about 1 % of a sequence frame's time in the writer
+thread, which runs behind inference (`benchmarks/exr_write.py`; results/exr_write.json): it did not
+pay for its code.
 """
 from __future__ import annotations
 
-import struct
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 
-from ..atomic import write_bytes
+from ..atomic import atomic_path
 from ..errors import file_error, one_line
 from .files import read_file_bytes
 
-
-def _exr_attribute(name: str, kind: str, value: bytes) -> bytes:
-    return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
-
-
-def exr_bytes(array_hw: np.ndarray, channel: str = "Y") -> bytes:
-    """One float32 H x W channel as an uncompressed scanline OpenEXR file (version 2, single part).
-
-    Byte for byte what the OpenEXR library writes for it (tested), in one numpy pass instead of
-    ~1 ms of library calls per 320x256 frame: the header (attributes in name order), the table of
-    line offsets, then per line its y, its byte count and its W little-endian floats.
-    """
-    pixels = np.ascontiguousarray(np.asarray(array_hw, dtype="<f4"))
-    if pixels.ndim != 2:
-        raise ValueError(f"write_exr expects H x W, got shape {pixels.shape}")
-    h, w = pixels.shape
-    if h == 0 or w == 0:
-        raise ValueError(f"write_exr cannot write an empty {w}x{h} image")
-    window = struct.pack("<iiii", 0, 0, w - 1, h - 1)
-    header = b"".join([
-        b"v/1\x01", struct.pack("<i", 2),  # magic number; version 2, no flags: one scanline part
-        _exr_attribute("channels", "chlist", channel.encode() + b"\0" + struct.pack("<iB3xii", 2, 0, 1, 1) + b"\0"),
-        _exr_attribute("compression", "compression", b"\0"),  # NO_COMPRESSION: one line per chunk
-        _exr_attribute("dataWindow", "box2i", window),
-        _exr_attribute("displayWindow", "box2i", window),
-        _exr_attribute("lineOrder", "lineOrder", b"\0"),  # increasing y
-        _exr_attribute("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
-        _exr_attribute("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0)),
-        _exr_attribute("screenWindowWidth", "float", struct.pack("<f", 1.0)),
-        _exr_attribute("type", "string", b"scanlineimage"),
-        b"\0",
-    ])
-    first = len(header) + 8 * h
-    offsets = first + (8 + 4 * w) * np.arange(h, dtype="<u8")
-    lines = np.empty((h, 2 + w), dtype="<i4")
-    lines[:, 0] = np.arange(h)
-    lines[:, 1] = 4 * w
-    lines[:, 2:] = pixels.view("<i4")
-    return header + offsets.tobytes() + lines.tobytes()
+_HEADER = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}  # copied per file: File() adds to it
 
 
 def write_exr(path: str | Path, array_hw: np.ndarray, channel: str = "Y") -> None:
-    """Write one float32 H x W channel (uncompressed scanline EXR, `exr_bytes`), atomically.
+    """Write one float32 H x W channel as an uncompressed scanline EXR (the OpenEXR library), atomically.
 
-    Uncompressed on purpose: ZIP shrank predicted inverse depth by ~3 % (float mantissas are noise
-    to it) and took ~12 ms per 540x360 frame against ~3 ms.
+    Uncompressed on purpose: ZIP makes predicted inverse depth barely smaller (float mantissas are
+    noise to it) and is several times slower to write (`benchmarks/exr_write.py`).
     """
-    write_bytes(path, exr_bytes(array_hw, channel))
+    pixels = np.ascontiguousarray(np.asarray(array_hw), dtype=np.float32)
+    if pixels.ndim != 2:
+        raise ValueError(f"write_exr expects H x W, got shape {pixels.shape}")
+    if pixels.size == 0:
+        raise ValueError(f"write_exr cannot write an empty {pixels.shape[1]}x{pixels.shape[0]} image")
+    with atomic_path(path) as tmp, OpenEXR.File(dict(_HEADER), {channel: pixels}) as exr:
+        exr.write(str(tmp))
 
 
 def read_exr(path: str | Path, channel: str | None = None) -> np.ndarray:
