@@ -1,7 +1,6 @@
 import os
 import pickle
 
-import numpy as np
 import pytest
 import torch
 
@@ -32,6 +31,7 @@ def test_own_format_round_trip(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # readable by others, as a shipped model must be
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("legacy", [False, True])
 @pytest.mark.parametrize("prefix", ["", "module."])
 def test_authors_checkpoint_loads_and_runs(tmp_path, legacy, prefix):
@@ -119,6 +119,7 @@ def _saved(path, seed: int, width: float = 0.125, **settings) -> MVDepthNet:
     return model
 
 
+@pytest.mark.slow
 def test_average_models_is_the_mean_of_the_weights(tmp_path):
     models = [_saved(tmp_path / f"{k}.safetensors", k) for k in range(3)]
     averaged, settings = average_models([tmp_path / f"{k}.safetensors" for k in range(3)])

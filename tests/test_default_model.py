@@ -43,6 +43,7 @@ def _mean_metrics(predictor: Predictor, scenes: list) -> dict[str, float]:
     return {k: float(np.mean([r[k] for r in rows])) for k in ("l1_rel", "l1_inv", "cp")}
 
 
+@pytest.mark.slow
 def test_default_model_beats_winner_take_all_on_unseen_generated_scenes(scenes: list) -> None:
     net = _mean_metrics(Predictor(weights=None, threads=1), scenes)
     wta = _mean_metrics(Predictor(method="planesweep", threads=1), scenes)

@@ -260,6 +260,7 @@ print("peak_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
 
 
+@pytest.mark.slow
 def test_a_4000x3000_pair_is_resized_and_fits_in_memory(tmp_path: Path, tiny_weights: Path) -> None:
     ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=96, width=128, baseline_m=0.15, n_meas=1)
     big = [cv2.resize(im, (4000, 3000), interpolation=cv2.INTER_LINEAR) for im in (ref, *meas)]
@@ -281,6 +282,7 @@ def test_a_4000x3000_pair_is_resized_and_fits_in_memory(tmp_path: Path, tiny_wei
 
 # --- a real process: the console output itself ---------------------------------------------------
 
+@pytest.mark.slow
 def test_real_process_prints_one_line_and_debug_a_traceback(scene: dict, tmp_path: Path) -> None:
     _tq_pose_file(scene, "0.1 0 0 0 0 0 0")
     args = [sys.executable, "-m", "mvdepth_cli", "predict", *map(str, scene["images"]), "--poses",

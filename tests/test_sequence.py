@@ -283,6 +283,7 @@ def test_plan_workers_splits_the_cpu_threads(monkeypatch: pytest.MonkeyPatch) ->
     assert torch.get_num_threads() == before
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_only_complete_files_and_a_rerun_matches(weights: Path, tmp_path: Path) -> None:
     folder = write_dvmvs(tmp_path / "long", [yaw_pose(0.12 * k, 0.0) for k in range(30)])
     out = tmp_path / "killed"

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 from click.testing import CliRunner
 from safetensors.torch import load_file
@@ -44,6 +45,7 @@ def _weights(path):
     return {k: v for k, v in load_file(str(path)).items()}
 
 
+@pytest.mark.slow
 def test_resume_equals_an_uninterrupted_run(tmp_path):
     torch.use_deterministic_algorithms(True)
     try:
@@ -150,6 +152,7 @@ def test_resume_takes_the_runs_options_and_refuses_conflicting_ones(tmp_path):
     assert saved["size"] == [64, 64] and saved["width"] == 0.0625 and saved["synthetic"] == 40
 
 
+@pytest.mark.slow
 def test_two_process_gloo_run_keeps_ranks_identical(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
@@ -164,6 +167,7 @@ def test_two_process_gloo_run_keeps_ranks_identical(tmp_path):
     assert (out / "last.safetensors").exists()
 
 
+@pytest.mark.slow
 def test_init_from_an_unfactored_checkpoint_factors_it_and_trains(tmp_path):
     from mvdepth_cli.checkpoint import load_model
 
