@@ -89,7 +89,7 @@ class FrameSink(Protocol):
     def discard(self) -> None: ...
 
 
-Predict = Callable[[Job, np.ndarray, list[np.ndarray], "int | None"], tuple[np.ndarray, dict[str, float]]]
+Predict = Callable[[Job, np.ndarray, list[np.ndarray], int | None], tuple[np.ndarray, dict[str, float]]]
 
 
 class OrderedExecutor:
@@ -109,6 +109,7 @@ class OrderedExecutor:
         self.seq, self.steps, self.out_dir, self.predict = seq, steps, out_dir, predict
         self.workers, self.threads, self.max_frames = workers, threads, max_frames
         self.write_s = 0.0  # time the writer spent writing files
+        self._writer: Writer | None = None  # the writer thread of the run in progress
 
     def run(self, sink: FrameSink) -> bool:
         """Every step, in order, into `sink` -> True; False when `max_frames` stopped the run."""
