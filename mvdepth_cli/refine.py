@@ -4,7 +4,7 @@ planes around a prior (the network's estimate), as tSGM does coarse-to-fine.
 A pixel's window is the K = 2 window + 1 consecutive planes lo..lo+K-1 around the plane nearest
 its prior (shifted, not cut, at the ends of the plane range: `window_planes`). Window costs are
 (H, W, K) float32, column k = plane lo + k, lower = better, the volume of `cost_volume` restricted
-to the window (`cost_volume.cost_volume_window`; `cost_volume.window_costs` from a full volume).
+to the window (`cost_window.cost_volume_window`; `cost_window.window_costs` from a full volume).
 `window_sgm_aggregate` is semi-global aggregation over them: a path's predecessor holds other
 planes, so its states are aligned plane by plane and a plane outside its window counts as +inf
 (reachable only through the P2 jump). With every pixel's window
@@ -23,7 +23,7 @@ import numpy as np
 from . import native
 from .classical import _label_to_inv_depth, _refined_position
 from .sgm_sweep import check_penalties, check_threads, kernel_workers, path_directions, raster_passes
-from .cost_volume import cost_volume_window
+from .cost_window import cost_volume_window
 
 
 def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: int) -> np.ndarray:
@@ -174,7 +174,7 @@ def hybrid_refine(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs
     """A prior inverse depth refined by the cost volume's own precision -> (H, W) float32, 1/m.
 
     The volume of the +-`window` planes around the prior's plane (`window_planes`,
-    `cost_volume.cost_volume_window`), semi-global aggregation over it (`window_sgm_aggregate`,
+    `cost_window.cost_volume_window`), semi-global aggregation over it (`window_sgm_aggregate`,
     P1 = p1_factor s, P2 = p2_factor s, s = `spread` in cost units), the minimum in each window
     (`select_in_window`: the prior kept where the window says nothing, or, with a `band`, where the
     minimum is more than band x the prior away from it). Images, homographies as

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import plane_scene
-from mvdepth_cli import classical, cost_volume, geometry, refine
+from mvdepth_cli import classical, cost_volume, cost_window, geometry, refine
 
 PLANES = geometry.inverse_depth_planes(64, 0.5, 50.0)
 
@@ -61,20 +61,20 @@ def test_window_costs_equal_the_full_volume_in_the_window() -> None:
     imgs, homs = _views()
     full = cost_volume.cost_volume_fast(imgs[0], imgs[1:], homs, threads=1)
     lo = np.random.default_rng(1).integers(0, 64 - 7 + 1, full.shape[1:]).astype(np.int32)
-    window = cost_volume.cost_volume_window(imgs[0], imgs[1:], homs, lo, 7, threads=2)
-    np.testing.assert_allclose(window, cost_volume.window_costs(full, lo, 7), rtol=1e-5, atol=1e-5)
+    window = cost_window.cost_volume_window(imgs[0], imgs[1:], homs, lo, 7, threads=2)
+    np.testing.assert_allclose(window, cost_window.window_costs(full, lo, 7), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="do not fit"):
-        cost_volume.cost_volume_window(imgs[0], imgs[1:], homs, lo + 1, 7)
+        cost_window.cost_volume_window(imgs[0], imgs[1:], homs, lo + 1, 7)
 
 
 def test_plane_homographies_are_affine_in_the_inverse_depth() -> None:
     _, homs = _views()
-    base, delta, step = cost_volume.affine_homographies(homs)
+    base, delta, step = cost_window.affine_homographies(homs)
     np.testing.assert_allclose(base[:, None] + step[None, :, None] * delta[:, None],
                                np.stack(homs).reshape(2, 64, 9), rtol=1e-12, atol=1e-9)
     bent = [h.copy() for h in homs]
     bent[0][5, 0, 0] += 1.0
-    assert cost_volume.affine_homographies(bent) is None
+    assert cost_window.affine_homographies(bent) is None
 
 
 @pytest.mark.usefixtures("backend")
@@ -82,7 +82,7 @@ def test_window_sgm_over_every_plane_equals_sgm() -> None:
     cost = np.random.default_rng(3).uniform(0.0, 3.0, (16, 9, 11)).astype(np.float32)
     lo = np.zeros((9, 11), np.int32)
     full = classical.sgm_aggregate(cost, 0.2, 1.5, threads=1).transpose(1, 2, 0)
-    window = refine.window_sgm_aggregate(cost_volume.window_costs(cost, lo, 16), lo, 0.2, 1.5, threads=2)
+    window = refine.window_sgm_aggregate(cost_window.window_costs(cost, lo, 16), lo, 0.2, 1.5, threads=2)
     np.testing.assert_allclose(window, full, rtol=1e-5, atol=1e-5)
 
 
