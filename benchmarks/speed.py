@@ -20,195 +20,28 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-import native_kernels  # benchmarks/native_kernels.py, beside this script
+import native_kernels  # benchmarks/native_kernels.py and speed_parts.py, beside this script
 from mvdepth_cli import cost_volume as cost_volume_module, native
 from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
-from mvdepth_cli.classical import hybrid_statistics, planesweep_inverse_depth, sgm_inverse_depth
-from mvdepth_cli.cost_volume import cost_volume_fast, cost_volume_torch, normalize_image
-from mvdepth_cli.flops import EXCLUDED, count_flops
-from mvdepth_cli.geometry import inverse_depth_planes, make_K, plane_homographies, pose_from_tq, relative_pose
-from mvdepth_cli.model import MVDepthNet
+from mvdepth_cli.classical import planesweep_inverse_depth, sgm_inverse_depth
+from mvdepth_cli.flops import EXCLUDED
+from mvdepth_cli.geometry import inverse_depth_planes
 from mvdepth_cli.hardware import cpu_bf16, resolve_precision
+from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.predictor import DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, Predictor
 from mvdepth_cli.sequence import run_sequence
-from mvdepth_cli.sequence_stream import FrameWorkers, plan_workers
-
-W, H, N_PLANES = 320, 256, 64
-K = make_K(0.8 * W, 0.8 * W, W / 2 - 0.5, H / 2 - 0.5)
-PLANE_Z_M = 2.0  # the synthetic scenes show a textured plane z = 2 m in the world frame
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-RSS_WRAPPER = "import resource, subprocess, sys; r = subprocess.run(sys.argv[1:], capture_output=True, text=True); " \
-              "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode, repr(r.stderr[-300:]))"
+from mvdepth_cli.sequence_stream import plan_workers
+from speed_parts import (H, K, N_PLANES, W, bench_model, camera, cost_volume_ms, gemm_gflops, median_ms,
+                         parallel_predict_fps, peak_rss_mb, textured, view, write_sequence)
 
 
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def median_ms(fn: Callable[[], object], reps: int, warmup: int, device: str = "cpu") -> float:
-    """Median wall time (ms) of `fn` over `reps` calls after `warmup` calls."""
-    for _ in range(warmup):
-        fn()
-    sync(device)
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
-
-
-def gemm_gflops(precision: str, n: int, device: str, reps: int = 3) -> float:
-    """Best GFLOP/s of an n x n x n matmul (2 n^3 FLOPs) in `precision`."""
-    a = torch.randn(n, n, device=device).to(DTYPES[precision])
-    b = torch.randn(n, n, device=device).to(DTYPES[precision])
-    a @ b
-    sync(device)
-    best = float("inf")
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        a @ b
-        sync(device)
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * n**3 / best / 1e9
-
-
-def textured(height: int, width: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    img = rng.random((height, width, 3)).astype(np.float32)
-    img = 0.6 * img + 0.4 * cv2.resize(rng.random((height // 8, width // 8, 3)).astype(np.float32), (width, height))
-    img = cv2.GaussianBlur(img, (0, 0), 1.2)
-    return np.clip((img - img.min()) / (img.max() - img.min()) * 255, 0, 255).astype(np.uint8)
-
-
-def view(canvas: np.ndarray, world_T_cam: np.ndarray) -> np.ndarray:
-    """RGB image of the plane as seen by a camera; canvas = camera-at-origin's view padded by W, H."""
-    H_0c = plane_homographies(K, K, relative_pose(np.eye(4), world_T_cam), [1.0 / PLANE_Z_M])[0]
-    offset = np.array([[1.0, 0.0, -W], [0.0, 1.0, -H], [0.0, 0.0, 1.0]])
-    return cv2.warpPerspective(canvas, H_0c @ offset, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-
-
-def camera(k: int) -> np.ndarray:
-    """Camera k of a path along x (0.15 m steps) with a slow yaw."""
-    half = np.radians(1.0 * k) / 2
-    return pose_from_tq([0.15 * k, 0.02 * np.sin(k), 0.0], [0.0, np.sin(half), 0.0, np.cos(half)])
-
-
-def write_sequence(folder: Path, canvas: np.ndarray, n_frames: int) -> Path:
-    """A DeepVideoMVS-layout folder (images/, depth/ in mm, poses.txt, K.txt) of the camera path,
-    cameras 0-39 and back again, as often as `n_frames` takes."""
-    (folder / "images").mkdir(parents=True)
-    (folder / "depth").mkdir()
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays_hw3 = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
-    poses = [camera(k % 80 if k % 80 < 40 else 79 - k % 80) for k in range(n_frames)]  # there and back
-    for k, T in enumerate(poses):
-        cv2.imwrite(str(folder / "images" / f"{k:05d}.png"), view(canvas, T)[:, :, ::-1])
-        depth_m = (PLANE_Z_M - T[2, 3]) / (rays_hw3 @ T[:3, :3].T)[..., 2]
-        cv2.imwrite(str(folder / "depth" / f"{k:05d}.png"), np.round(depth_m * 1000).astype(np.uint16))
-    (folder / "poses.txt").write_text("".join(" ".join(f"{x:.12g}" for x in T.flatten()) + "\n" for T in poses))
-    (folder / "K.txt").write_text("\n".join(" ".join(f"{x:.9g}" for x in row) for row in K) + "\n")
-    return folder
-
-
-def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
-    """The bare cost volume (64 planes, 2 frames): `cost_volume_fast` on CPU (the compiled kernel
-    where it was built, else OpenCV warps), torch path on CUDA."""
-    ref_n = normalize_image(scene["ref"])
-    meas_n = [normalize_image(m) for m in scene["meas"]]
-    inv_depths = inverse_depth_planes(N_PLANES)
-    homs = [plane_homographies(K, K, relative_pose(scene["ref_T"], T), inv_depths) for T in scene["meas_T"]]
-    if not device.startswith("cuda"):
-        out = np.empty((N_PLANES, H, W), np.float32)
-        return median_ms(lambda: cost_volume_fast(ref_n, meas_n, homs, out_dhw=out), reps, warmup)
-    to_t = lambda a: torch.from_numpy(a).to(device).permute(2, 0, 1)  # noqa: E731
-    ref_t, meas_t = to_t(ref_n)[None], torch.stack([to_t(m) for m in meas_n])[None]
-    homs_t = torch.from_numpy(np.stack(homs)).to(device)[None]
-    return median_ms(lambda: cost_volume_torch(ref_t, meas_t, homs_t), reps, warmup, device)
-
-
-def bench_model(name: str, weights: Path | None, precision: str, scene: dict, args: argparse.Namespace,
-                gemm: dict, compile: bool = False, method: str = "network",
-                hybrid_window: int | None = None) -> tuple[dict, Predictor]:
-    """Median cost-volume / network / refine / end-to-end times of `Predictor.predict`, FLOPs and FLOP
-    bound (of the network only). hybrid_window: the hybrid with that window for every image (and its
-    rule's P2 for it) instead of the window its rule picks for this scene."""
-    p2 = None if hybrid_window is None else {HYBRID_CLEAN[0]: HYBRID_CLEAN[1], HYBRID_NOISY[0]: HYBRID_NOISY[1]}.get(
-        hybrid_window)
-    p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method,
-                  hybrid_window=hybrid_window, hybrid_p2=p2)
-    call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
-    t_first = time.perf_counter()
-    call()
-    first_s = time.perf_counter() - t_first
-    for _ in range(args.warmup):
-        call()
-    rows = []
-    for _ in range(args.reps):
-        t0 = time.perf_counter()
-        call()
-        rows.append(dict(p.last_timings, wall_ms=(time.perf_counter() - t0) * 1e3))
-    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
-    s = p.settings
-    with torch.device("meta"):
-        net = MVDepthNet(s.n_planes, s.width, s.cost_rank)
-        h, w = p.net_height, p.net_width  # the network runs at its checkpoint's size (the input is resized)
-        flops = count_flops(net, torch.empty(1, 3, h, w), torch.empty(1, s.n_planes, h, w)).flops
-    bound_ms = flops / (gemm[p.precision]["best"] * 1e9) * 1e3
-    if method == "hybrid":
-        ref_norm, cost = p.cost_volume(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
-        window = p.hybrid_choice(hybrid_statistics(np.ascontiguousarray(cost))[1])[0]
-        method = f"hybrid{'' if hybrid_window is None else '+-' + str(window)}"
-    row = {"model": name, "method": method, "cost_rank": s.cost_rank, "precision_asked": precision,
-           "precision_reason": p.precision_reason, "width": s.width, "net_size": f"{w}x{h}", "precision": p.precision, "compiled": compile,
-           "fused_layers": p.n_fused,
-           "flops": flops, "cost_volume_ms": med["cost_volume_ms"], "network_ms": med["network_ms"],
-           "refine_ms": med["refine_ms"],
-           "predict_ms": med["wall_ms"], "fps": 1e3 / med["wall_ms"], "flop_bound_ms": bound_ms,
-           "x_flop_bound": med["network_ms"] / bound_ms, "first_call_s": first_s}
-    return row, p
-
-
-def parallel_predict_fps(p: Predictor, scene: dict, workers: int, threads: int | None, n_frames: int) -> float:
-    """Frames/s of `Predictor.predict_timed` on `workers` threads at once (as `run_sequence` runs it),
-    in memory: no reading, selection, scoring or writing."""
-    pool = FrameWorkers(workers, threads)
-    try:
-        call = lambda: p.predict_timed(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"], threads)  # noqa: E731
-        for f in [pool.submit(call) for _ in range(2 * workers)]:  # warm-up at this thread count
-            f.result()
-        t0 = time.perf_counter()
-        for f in [pool.submit(call) for _ in range(n_frames)]:
-            f.result()
-        return n_frames / (time.perf_counter() - t0)
-    finally:
-        pool.close()
-
-
-def peak_rss_mb(paths: dict, weights: Path, precision: str, device: str) -> float | None:
-    """Peak resident memory (MiB) of a `mvdepth predict` subprocess on the 320x256 pair."""
-    cmd = [sys.executable, "-m", "mvdepth_cli", "predict", *map(str, paths["images"]), "--poses", str(paths["poses"]),
-           "--intrinsics", str(paths["K"]), "--weights", str(weights), "--out", str(paths["out"]),
-           "--precision", precision, "--device", device]
-    wrapped = subprocess.run([sys.executable, "-c", RSS_WRAPPER, *cmd], capture_output=True, text=True, check=True)
-    out = wrapped.stdout.split(" ", 2)
-    if out[1] != "0":
-        print(f"  mvdepth predict failed: {out[2]}", file=sys.stderr)
-        return None
-    return int(out[0]) / 1024.0  # ru_maxrss is in KiB on Linux
-
-
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
@@ -223,6 +56,11 @@ def main() -> None:
     ap.add_argument("--models-only", action="store_true", help=argparse.SUPPRESS)  # what --avx2's subprocess runs
     args = ap.parse_args()
     args.reps, args.warmup = (3, 1) if args.quick else (20, 3)
+    return args
+
+
+def machine(args: argparse.Namespace) -> tuple[dict, list[str]]:
+    """The machine and settings of this run (printed), and the precisions to time."""
     if args.threads:
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)
@@ -255,7 +93,11 @@ def main() -> None:
     print(f"torch CPU capability {res['machine']['cpu_capability']}; --precision auto -> {auto_precision} ({auto_why})"
           + ("" if cuda or native_bf16 or args.all_precisions else "; bf16 rows skipped (emulated here: "
                                                                    "--all-precisions times them)"))
+    return res, precisions
 
+
+def gemm_section(args: argparse.Namespace, precisions: list[str], res: dict) -> dict:
+    """GEMM GFLOP/s per precision at two sizes, the best of them: the compute limit of the FLOP bound."""
     sizes = (1024, 2048) if args.quick else (2048, 4096)
     gemm = {p: {str(n): gemm_gflops(p, n, args.device) for n in sizes} for p in precisions}
     for g in gemm.values():
@@ -263,10 +105,12 @@ def main() -> None:
     res["gemm_gflops"] = gemm
     print("GEMM GFLOP/s: " + ", ".join(f"{p} {g['best']:.0f} ({' / '.join(f'{n}: {g[str(n)]:.0f}' for n in sizes)})"
                                        for p, g in gemm.items()))
+    return gemm
 
-    canvas = textured(3 * H, 3 * W, seed=3)
-    ref_T, meas_T = camera(2), [camera(0), camera(4)]
-    scene = {"ref": view(canvas, ref_T), "meas": [view(canvas, T) for T in meas_T], "ref_T": ref_T, "meas_T": meas_T}
+
+def cost_volume_section(args: argparse.Namespace, scene: dict, res: dict) -> None:
+    """The bare cost volume, and (where the kernel was built) the kernel and OpenCV's warps in turn."""
+    cuda = args.device.startswith("cuda")
     res["cost_volume_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
     chosen = dict(cost_volume_module.COST_PATHS)  # the one-off measurement's choice for this shape
     res["cost_volume_path_choice"] = {str(k): v for k, v in chosen.items()}
@@ -284,96 +128,116 @@ def main() -> None:
         print(f"  OpenCV warps (the fallback): {res['cost_volume_opencv_ms']:.1f} ms "
               f"({res['cost_volume_opencv_ms'] / res['cost_volume_ms']:.2f}x the kernel's time)")
 
-    with tempfile.TemporaryDirectory(prefix="mvdepth-speed-") as tmp_dir:
-        tmp = Path(tmp_dir)
-        torch.manual_seed(0)
-        if DEFAULT_WEIGHTS.is_file():
-            default_w, res["default_weights"] = None, "shipped (mvdepth-default.safetensors)"
-        else:
-            default_w = save_model(tmp / "default.safetensors", MVDepthNet(N_PLANES, 0.25, 16),
-                                   ModelSettings(width=0.25, net_width_px=160, net_height_px=128, cost_rank=16))
-            res["default_weights"] = "RANDOM width 0.25: the shipped default weights are not installed"
-        # the default model of before this change (unfactored entry layer; speed does not depend on weights)
-        before_w = save_model(tmp / "before.safetensors", MVDepthNet(N_PLANES, 0.25),
-                              ModelSettings(width=0.25, net_width_px=160, net_height_px=128))
-        full_w = save_model(tmp / "full.safetensors", MVDepthNet(N_PLANES, 1.0), ModelSettings(width=1.0))
-        print(f"default model: {res['default_weights']}; before = the previous default's network (width 0.25, "
-              f"unfactored, random weights); full model: random width 1.0")
-        print(f"{'model':8s} {'method':10s} {'net':7s} {'prec':5s} {'GFLOP':>7s} {'cost ms':>8s} {'net ms':>8s} "
-              f"{'refine ms':>9s} {'predict ms':>10s} {'FPS':>6s} {'bound ms':>9s} {'x bound':>8s}")
-        res["models"], predictors = [], {}
-        jobs = [("default", default_w, p, False, m, None) for p in precisions for m in ("hybrid", "network")]
-        jobs += [("default", default_w, p, False, "hybrid", w) for p in precisions
-                 for w in (HYBRID_CLEAN[0], HYBRID_NOISY[0])]
-        jobs += [("before", before_w, p, False, "network", None) for p in precisions]
-        jobs += [("full", full_w, p, False, "network", None) for p in precisions]
-        jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []
-        for name, weights, precision, compiled, method, window in jobs:
-            row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method, window)
-            res["models"].append(row)
-            if name == "default" and method == DEFAULT_METHOD and window is None and not compiled:
-                predictors[precision] = p
-            del p
-            print(f"{name + ('*' if compiled else ''):8s} {row['method']:10s} {row['net_size']:7s} {precision:5s} "
-                  f"{row['flops'] / 1e9:7.1f} {row['cost_volume_ms']:8.1f} {row['network_ms']:8.1f} "
-                  f"{row['refine_ms']:9.1f} {row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} {row['x_flop_bound']:8.2f}")
-        print(f"  input 320x256, resized to each model's net size; predict ms = Predictor.predict end to end; "
-              f"cost ms = its resize + normalise + cost volume; net ms = the network; refine ms = the hybrid's "
-              f"refinement at 320x256 (windowed cost volume + SGM; hybrid+-N: that window forced); "
-              f"FLOPs = 2 x conv MACs counted from the layer shapes (not counted: {EXCLUDED})"
-              + ("; * = torch.compile" if args.compile else ""))
-        if args.models_only:
-            print(json.dumps({"models": res["models"], "machine": res["machine"]}))
-            return
-        if args.avx2:  # the same rows as on an AVX2-only CPU, in the same run
-            env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
-            cmd = [sys.executable, __file__, "--models-only", "--device", args.device] + (["--quick"] if args.quick else []) \
-                + (["--threads", str(args.threads)] if args.threads else [])
-            run = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
-            sub_res = json.loads(run.stdout.strip().splitlines()[-1])
-            res["models_avx2"], res["machine_avx2"] = sub_res["models"], sub_res["machine"]
-            print("as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2; the compiled kernels pick their "
-                  "path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
-                                                   for r in res["models_avx2"]))
 
-        res["sequence"] = []
-        folder = write_sequence(tmp / "seq", canvas, 8 if args.quick else 100)
-        n_workers, threads_each = plan_workers(torch.device(args.device))
-        for precision, p in predictors.items():
-            # predict-only FPS (as in the table) measured again just before and after the sequence
-            # run, so that the ratio compares two figures of the same minute on this noisy machine
-            call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
-            before_fps = 1e3 / median_ms(call, args.reps, args.warmup)
-            result = run_sequence(folder, tmp / f"seq-out-{precision}", predictor=p, progress=False, resume=False)
-            fps = result.timing["frames_per_second"]
-            after_fps = 1e3 / median_ms(call, args.reps, args.warmup)
-            predict_fps = (before_fps + after_fps) / 2
-            parallel_fps = parallel_predict_fps(p, scene, n_workers, threads_each, 10 if args.quick else 60)
-            res["sequence"].append({"precision": precision, "frames": result.n_predicted, "fps": fps,
-                                    "workers": n_workers, "threads_per_worker": threads_each,
-                                    "predict_fps": predict_fps, "predict_fps_before_after": [before_fps, after_fps],
-                                    "ratio": fps / predict_fps,
-                                    "parallel_predict_fps": parallel_fps, "ratio_to_parallel": fps / parallel_fps,
-                                    "stages_ms_per_frame": {k: v["per_frame"]
-                                                            for k, v in result.timing["stages_ms"].items()}})
-            print(f"sequence (default model, {precision}, {result.n_predicted} frames, load + select + predict + write "
-                  f"+ metrics, {n_workers} frames at once): {fps:.1f} frames/s = {fps / predict_fps:.2f} x predict-only "
-                  f"({predict_fps:.1f}); {fps / parallel_fps:.2f} x predict-only with the same {n_workers} frames at once "
-                  f"and no files ({parallel_fps:.1f})")
-        del predictors
+def default_weights(tmp: Path, res: dict) -> tuple[Path | None, Path, Path]:
+    """(the default model's weights (None: the shipped ones), the previous default's, the full model's)."""
+    torch.manual_seed(0)
+    if DEFAULT_WEIGHTS.is_file():
+        default_w, res["default_weights"] = None, "shipped (mvdepth-default.safetensors)"
+    else:
+        default_w = save_model(tmp / "default.safetensors", MVDepthNet(N_PLANES, 0.25, 16),
+                               ModelSettings(width=0.25, net_width_px=160, net_height_px=128, cost_rank=16))
+        res["default_weights"] = "RANDOM width 0.25: the shipped default weights are not installed"
+    # the default model of before this change (unfactored entry layer; speed does not depend on weights)
+    before_w = save_model(tmp / "before.safetensors", MVDepthNet(N_PLANES, 0.25),
+                          ModelSettings(width=0.25, net_width_px=160, net_height_px=128))
+    full_w = save_model(tmp / "full.safetensors", MVDepthNet(N_PLANES, 1.0), ModelSettings(width=1.0))
+    return default_w, before_w, full_w
 
-        (tmp / "pair").mkdir()
-        paths = {"images": [tmp / "pair" / n for n in ("ref.png", "meas0.png", "meas1.png")],
-                 "poses": tmp / "pair" / "poses.txt", "K": tmp / "pair" / "K.txt", "out": tmp / "pair-out"}
-        for path, img in zip(paths["images"], [scene["ref"], *scene["meas"]]):
-            cv2.imwrite(str(path), img[:, :, ::-1])
-        paths["poses"].write_text("".join(" ".join(f"{x:.12g}" for x in T.flatten()) + "\n" for T in [ref_T, *meas_T]))
-        paths["K"].write_text("\n".join(" ".join(f"{x:.9g}" for x in row) for row in K) + "\n")
-        rss_precisions = ["fp32"] if args.quick else precisions
-        res["peak_rss_mb"] = {p: peak_rss_mb(paths, full_w, p, args.device) for p in rss_precisions}
-        print("peak RSS of `mvdepth predict`, full model: " + ", ".join(
-            f"{p} {v:.0f} MiB" if v is not None else f"{p} failed" for p, v in res["peak_rss_mb"].items()))
 
+def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions: list[str], gemm: dict,
+                   res: dict) -> tuple[dict[str, Predictor], Path]:
+    """The table of models x methods x precisions; the default predictors (by precision) and the full
+    model's weights, for the sections after."""
+    default_w, before_w, full_w = default_weights(tmp, res)
+    print(f"default model: {res['default_weights']}; before = the previous default's network (width 0.25, "
+          f"unfactored, random weights); full model: random width 1.0")
+    print(f"{'model':8s} {'method':10s} {'net':7s} {'prec':5s} {'GFLOP':>7s} {'cost ms':>8s} {'net ms':>8s} "
+          f"{'refine ms':>9s} {'predict ms':>10s} {'FPS':>6s} {'bound ms':>9s} {'x bound':>8s}")
+    res["models"], predictors = [], {}
+    jobs = [("default", default_w, p, False, m, None) for p in precisions for m in ("hybrid", "network")]
+    jobs += [("default", default_w, p, False, "hybrid", w) for p in precisions
+             for w in (HYBRID_CLEAN[0], HYBRID_NOISY[0])]
+    jobs += [("before", before_w, p, False, "network", None) for p in precisions]
+    jobs += [("full", full_w, p, False, "network", None) for p in precisions]
+    jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []
+    for name, weights, precision, compiled, method, window in jobs:
+        row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method, window)
+        res["models"].append(row)
+        if name == "default" and method == DEFAULT_METHOD and window is None and not compiled:
+            predictors[precision] = p
+        del p
+        print(f"{name + ('*' if compiled else ''):8s} {row['method']:10s} {row['net_size']:7s} {precision:5s} "
+              f"{row['flops'] / 1e9:7.1f} {row['cost_volume_ms']:8.1f} {row['network_ms']:8.1f} "
+              f"{row['refine_ms']:9.1f} {row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} {row['x_flop_bound']:8.2f}")
+    print(f"  input 320x256, resized to each model's net size; predict ms = Predictor.predict end to end; "
+          f"cost ms = its resize + normalise + cost volume; net ms = the network; refine ms = the hybrid's "
+          f"refinement at 320x256 (windowed cost volume + SGM; hybrid+-N: that window forced); "
+          f"FLOPs = 2 x conv MACs counted from the layer shapes (not counted: {EXCLUDED})"
+          + ("; * = torch.compile" if args.compile else ""))
+    return predictors, full_w
+
+
+def avx2_section(args: argparse.Namespace, res: dict) -> None:
+    """The same rows as on an AVX2-only CPU, in the same run (a subprocess with oneDNN capped)."""
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+    cmd = [sys.executable, __file__, "--models-only", "--device", args.device] + (["--quick"] if args.quick else []) \
+        + (["--threads", str(args.threads)] if args.threads else [])
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    sub_res = json.loads(run.stdout.strip().splitlines()[-1])
+    res["models_avx2"], res["machine_avx2"] = sub_res["models"], sub_res["machine"]
+    print("as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2; the compiled kernels pick their "
+          "path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
+                                           for r in res["models_avx2"]))
+
+
+def sequence_section(args: argparse.Namespace, tmp: Path, canvas: np.ndarray, scene: dict,
+                     predictors: dict[str, Predictor], res: dict) -> None:
+    """`run_sequence` frames/s against predict-only frames/s, measured around it, per precision."""
+    res["sequence"] = []
+    folder = write_sequence(tmp / "seq", canvas, 8 if args.quick else 100)
+    n_workers, threads_each = plan_workers(torch.device(args.device))
+    for precision, p in predictors.items():
+        # predict-only FPS (as in the table) measured again just before and after the sequence
+        # run, so that the ratio compares two figures of the same minute on this noisy machine
+        call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
+        before_fps = 1e3 / median_ms(call, args.reps, args.warmup)
+        result = run_sequence(folder, tmp / f"seq-out-{precision}", predictor=p, progress=False, resume=False)
+        fps = result.timing["frames_per_second"]
+        after_fps = 1e3 / median_ms(call, args.reps, args.warmup)
+        predict_fps = (before_fps + after_fps) / 2
+        parallel_fps = parallel_predict_fps(p, scene, n_workers, threads_each, 10 if args.quick else 60)
+        res["sequence"].append({"precision": precision, "frames": result.n_predicted, "fps": fps,
+                                "workers": n_workers, "threads_per_worker": threads_each,
+                                "predict_fps": predict_fps, "predict_fps_before_after": [before_fps, after_fps],
+                                "ratio": fps / predict_fps,
+                                "parallel_predict_fps": parallel_fps, "ratio_to_parallel": fps / parallel_fps,
+                                "stages_ms_per_frame": {k: v["per_frame"]
+                                                        for k, v in result.timing["stages_ms"].items()}})
+        print(f"sequence (default model, {precision}, {result.n_predicted} frames, load + select + predict + write "
+              f"+ metrics, {n_workers} frames at once): {fps:.1f} frames/s = {fps / predict_fps:.2f} x predict-only "
+              f"({predict_fps:.1f}); {fps / parallel_fps:.2f} x predict-only with the same {n_workers} frames at once "
+              f"and no files ({parallel_fps:.1f})")
+
+
+def rss_section(args: argparse.Namespace, tmp: Path, scene: dict, full_w: Path, precisions: list[str],
+                res: dict) -> None:
+    """Peak RSS of a `mvdepth predict` subprocess with the full model on the 320x256 pair."""
+    (tmp / "pair").mkdir()
+    paths = {"images": [tmp / "pair" / n for n in ("ref.png", "meas0.png", "meas1.png")],
+             "poses": tmp / "pair" / "poses.txt", "K": tmp / "pair" / "K.txt", "out": tmp / "pair-out"}
+    for path, img in zip(paths["images"], [scene["ref"], *scene["meas"]]):
+        cv2.imwrite(str(path), img[:, :, ::-1])
+    paths["poses"].write_text("".join(" ".join(f"{x:.12g}" for x in T.flatten()) + "\n" for T in [scene["ref_T"], *scene["meas_T"]]))
+    paths["K"].write_text("\n".join(" ".join(f"{x:.9g}" for x in row) for row in K) + "\n")
+    rss_precisions = ["fp32"] if args.quick else precisions
+    res["peak_rss_mb"] = {p: peak_rss_mb(paths, full_w, p, args.device) for p in rss_precisions}
+    print("peak RSS of `mvdepth predict`, full model: " + ", ".join(
+        f"{p} {v:.0f} MiB" if v is not None else f"{p} failed" for p, v in res["peak_rss_mb"].items()))
+
+
+def sgm_section(args: argparse.Namespace, res: dict) -> None:
+    """SGM (compiled and not) and planesweep on one volume; every compiled kernel against its numpy twin."""
     cost = np.random.default_rng(0).random((N_PLANES, H, W), dtype=np.float32) * 3
     inv_depths = inverse_depth_planes(N_PLANES)
     threads = torch.get_num_threads()
@@ -392,6 +256,9 @@ def main() -> None:
         res["native_kernels"] = native_kernels.run(640, 480, 10 if args.quick else 50)
         native_kernels.print_tables(res["native_kernels"])
 
+
+def targets_section(res: dict) -> None:
+    """The project's speed targets, from the figures above."""
     rows = {(r["model"], r["method"], r["precision"]): r for r in res["models"] if not r["compiled"]}
     full_low = rows.get(("full", "network", "bf16"), rows[("full", "network", "fp32")])
     best_default = max((r for r in res["models"] if r["model"] == "default" and r["method"] == DEFAULT_METHOD),
@@ -416,6 +283,29 @@ def main() -> None:
           f"{slowest['method']}, {slowest['fps']:.1f} FPS: {slowest['fps'] / before['fps']:.2f}x), full {full_low['precision']} {full_low['x_flop_bound']:.2f} x bound "
           f"(<= 1.5), sequence {min(s['ratio'] for s in res['sequence']):.2f} x predict (>= 0.9)")
     print(f"load avg at start {res['load_avg_start'][0]:.2f}, at end {res['load_avg_end'][0]:.2f}")
+
+
+def main() -> None:
+    args = parse_args()
+    res, precisions = machine(args)
+    gemm = gemm_section(args, precisions, res)
+    canvas = textured(3 * H, 3 * W, seed=3)
+    ref_T, meas_T = camera(2), [camera(0), camera(4)]
+    scene = {"ref": view(canvas, ref_T), "meas": [view(canvas, T) for T in meas_T], "ref_T": ref_T, "meas_T": meas_T}
+    cost_volume_section(args, scene, res)
+    with tempfile.TemporaryDirectory(prefix="mvdepth-speed-") as tmp_dir:
+        tmp = Path(tmp_dir)
+        predictors, full_w = models_section(args, tmp, scene, precisions, gemm, res)
+        if args.models_only:
+            print(json.dumps({"models": res["models"], "machine": res["machine"]}))
+            return
+        if args.avx2:
+            avx2_section(args, res)
+        sequence_section(args, tmp, canvas, scene, predictors, res)
+        del predictors
+        rss_section(args, tmp, scene, full_w, precisions, res)
+    sgm_section(args, res)
+    targets_section(res)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(res, indent=2) + "\n")
