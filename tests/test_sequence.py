@@ -182,7 +182,9 @@ def test_metrics_are_those_of_the_written_depth_against_ground_truth(reference, 
 def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path, weights: Path,
                                                      tmp_path: Path) -> None:
     out = tmp_path / "out"
-    predictor = Predictor(weights=weights)
+    # precision auto, as the CLI's runs (bf16 on CPUs with AMX or AVX512-BF16): a frame made at
+    # another precision is not reused
+    predictor = Predictor(weights=weights, precision="auto")
     real_predict, calls = predictor.predict_timed, []
 
     def crash_after_five(*args, **kwargs):
@@ -198,7 +200,8 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
     assert len([n for n in left if n.endswith(".invdepth.exr")]) == 5
     assert not any(n.endswith(".tmp") or n in ("frames.csv", "summary.json") for n in left), left
     # max_frames stops the same way, without an exception
-    stopped = run_sequence(hand_folder, out, weights=weights, point_cloud=True, progress=False, max_frames=2)
+    stopped = run_sequence(hand_folder, out, weights=weights, point_cloud=True, progress=False, max_frames=2,
+                           precision="auto")
     assert not stopped.complete and stopped.n_resumed == 5 and stopped.n_predicted == 2
     assert not (out / "frames.csv").exists()
 
