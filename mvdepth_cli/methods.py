@@ -21,14 +21,27 @@ if TYPE_CHECKING:
 METHODS = ("network", "hybrid", "planesweep", "sgm")
 NETWORK_METHODS = ("network", "hybrid")  # the methods that run the network (and need weights)
 DEFAULT_METHOD = "hybrid"  # the most accurate on generated scenes, ordinary and clean (MODEL_CARD.md)
-# the hybrid's window (planes either side of the network's estimate) and SGM penalty P2 (x the cost
-# spread): a wide one where the images match exactly (the residual of the network's cost volume,
-# `classical.hybrid_statistics`, below HYBRID_CLEAN_BELOW), none elsewhere (window 0: the network's
-# estimate as it is); chosen on generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py)
-HYBRID_CLEAN = (7, 8.0)
-HYBRID_NOISY = (0, 16.0)
-HYBRID_CLEAN_BELOW = 0.35
-HYBRID_BAND = 0.5  # the network's value kept where the refined one is more than 50 % (of inverse depth) off it
+
+
+@dataclass(frozen=True)
+class HybridTier:
+    """One tier of the hybrid's rule: for images whose network cost volume has a residual below
+    `below` (`classical.hybrid_statistics`), refine within +-`window` planes with SGM penalty P2 =
+    `p2` x the cost spread, keeping the network's value where the refined one is more than `band` x
+    it away (None: no band). Window 0: the network's estimate as it is."""
+
+    below: float
+    window: int
+    p2: float
+    band: float | None
+
+
+# the hybrid's rule, tiers in order (the first whose `below` the residual is under): a wide window
+# where the images match exactly, a narrower one with a tighter band where they match less well,
+# none elsewhere; chosen on generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py)
+HYBRID_RULE = (HybridTier(0.3, 7, 8.0, 0.5), HybridTier(0.5, 5, 8.0, 0.3), HybridTier(float("inf"), 0, 16.0, None))
+HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
+HYBRID_NOISY = (HYBRID_RULE[-1].window, HYBRID_RULE[-1].p2)  # and of the noisiest: the network alone
 HYBRID_SIZE = (320, 256)  # (W, H) at which the hybrid refines: SGM's and the accuracy protocol's resolution
 
 
@@ -75,13 +88,14 @@ class Network(DepthMethod):
 class Hybrid(Network):
     """The network's estimate, upsampled to `size` (W, H), refined there by semi-global matching over
     the cost volume of the +-window planes around it (`refine.hybrid_refine`; P1 = p1 s, P2 = p2 s,
-    s the spread of the network's cost volume). window / p2 None: chosen per image by `choice`;
-    band: the network's value kept where the refined one is more than band x it away (None: no band)."""
+    s the spread of the network's cost volume). window / p2 / band "auto" (band) or None (window, p2):
+    chosen per image by `tier` from `HYBRID_RULE`; band: the network's value kept where the refined
+    one is more than band x it away (None: no band)."""
 
     window: int | None = None
     p2: float | None = None
     size: tuple[int, int] = HYBRID_SIZE
-    band: float | None = HYBRID_BAND
+    band: float | str | None = "auto"
     p1: float = 2.0
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
@@ -93,22 +107,28 @@ class Hybrid(Network):
             raise MvdepthError(f"hybrid window must be an integer >= 0, got {self.window}")
         if self.p2 is not None and not (np.isfinite(self.p2) and self.p2 >= 0):
             raise MvdepthError(f"hybrid P2 must be finite and >= 0, got {self.p2}")
-        if self.band is not None and not (np.isfinite(self.band) and self.band >= 0):
-            raise MvdepthError(f"hybrid band must be finite and >= 0, got {self.band}")
+        if self.band != "auto" and self.band is not None and not (
+                not isinstance(self.band, str) and np.isfinite(self.band) and self.band >= 0):
+            raise MvdepthError(f"hybrid band must be finite and >= 0, \"auto\" or None, got {self.band!r}")
         size = (int(self.size[0]), int(self.size[1]))
         if min(size) < 1:
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
         self.window = None if self.window is None else int(self.window)
         self.p2 = None if self.p2 is None else float(self.p2)
-        self.band = None if self.band is None else float(self.band)
+        self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
+    def tier(self, residual: float) -> HybridTier:
+        """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
+        (`classical.hybrid_statistics`), with `window` / `p2` / `band`, where given, instead."""
+        rule = next(t for t in HYBRID_RULE if residual < t.below)
+        return HybridTier(rule.below, rule.window if self.window is None else self.window,
+                          rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band)
+
     def choice(self, residual: float) -> tuple[int, float]:
-        """(window in planes, P2 factor) for an image whose network cost volume has this residual
-        (`classical.hybrid_statistics`): `HYBRID_CLEAN` below `HYBRID_CLEAN_BELOW`, else `HYBRID_NOISY`
-        (window 0: no refinement); `window` / `p2`, where given, instead."""
-        window, p2 = HYBRID_CLEAN if residual < HYBRID_CLEAN_BELOW else HYBRID_NOISY
-        return (window if self.window is None else self.window, p2 if self.p2 is None else self.p2)
+        """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
+        tier = self.tier(residual)
+        return tier.window, tier.p2
 
     def refine(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
                prior_inv_hw: np.ndarray, cost_dhw: np.ndarray | torch.Tensor, threads: int | None) -> np.ndarray:
@@ -118,20 +138,21 @@ class Hybrid(Network):
 
         w, h = self.size
         spread, residual = classical.hybrid_statistics(_numpy_cost(cost_dhw))
-        window, p2 = self.choice(residual)
+        tier = self.tier(residual)
         prior = np.asarray(prior_inv_hw, np.float32)
         if prior.shape != (h, w):
             prior = cv2.resize(prior, (w, h), interpolation=cv2.INTER_LINEAR)
-        if window == 0:  # no window: the prior as it is
+        if tier.window == 0:  # no window: the prior as it is
             return prior
         imgs, homs = predictor.views(rgbs, Ks, poses, w, h, "pixel")
-        return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, window,
-                                    self.p1, p2, band=self.band, threads=threads)
+        return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
+                                    self.p1, tier.p2, band=tier.band, threads=threads)
 
     def info(self) -> dict[str, Any]:
-        rule = {"clean": {"window": HYBRID_CLEAN[0], "p2": HYBRID_CLEAN[1]},
-                "noisy": {"window": HYBRID_NOISY[0], "p2": HYBRID_NOISY[1]},
-                "clean_below_residual": HYBRID_CLEAN_BELOW, "band": self.band}
+        tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p2": t.p2,
+                  "band": t.band} for t in HYBRID_RULE]
+        rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
+                "band": self.band}
         return {"hybrid_window": "auto" if self.window is None else self.window,
                 "hybrid_p2": "auto" if self.p2 is None else self.p2,
                 "hybrid_rule": rule, "hybrid_size_px": list(self.size), "sgm_p1": self.p1}

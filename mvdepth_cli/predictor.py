@@ -20,12 +20,12 @@ from .errors import MvdepthError, NoBaselineWarning
 from .geometry import baseline_m, inverse_depth_planes, is_rotation
 from .hardware import PRECISIONS, resolve_precision
 from .inference import InferenceNetwork, optimize_for_inference
-from .methods import (DEFAULT_METHOD, HYBRID_BAND, HYBRID_CLEAN, HYBRID_CLEAN_BELOW, HYBRID_NOISY, HYBRID_SIZE,
-                      METHODS, NETWORK_METHODS, DepthMethod, Hybrid, make_method)
+from .methods import (DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, HYBRID_RULE, HYBRID_SIZE, METHODS, NETWORK_METHODS,
+                      DepthMethod, Hybrid, make_method)
 from .views import prepare_views
 
 # the names importers take from here (the methods' constants live in `methods`)
-__all__ = ["DEFAULT_METHOD", "HYBRID_BAND", "HYBRID_CLEAN", "HYBRID_CLEAN_BELOW", "HYBRID_NOISY", "HYBRID_SIZE",
+__all__ = ["DEFAULT_METHOD", "HYBRID_CLEAN", "HYBRID_NOISY", "HYBRID_RULE", "HYBRID_SIZE",
            "METHODS", "MIN_BASELINE_M", "NETWORK_METHODS", "Predictor", "resolve_device"]
 MIN_BASELINE_M = 1e-4
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -66,7 +66,7 @@ class Predictor:
     (MVDepthNet alone), "planesweep" (winner-take-all after box aggregation) or "sgm" (semi-global
     matching over the planes), or a `methods.DepthMethod` object; the classical methods need no
     weights. method_options, with a name: the method's settings, hybrid_window / hybrid_p2 (None:
-    chosen per image by `hybrid_choice`), hybrid_size (W, H), hybrid_band (None: no band), sgm_p1
+    chosen per image by `hybrid_choice`), hybrid_size (W, H), hybrid_band ("auto": the rule's, None: no band), sgm_p1
     (also the hybrid's P1), sgm_p2, box (see `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it
     natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one chosen and

@@ -73,3 +73,27 @@ def test_hybrid_recovers_a_plane_the_untrained_network_misses(tiny_weights) -> N
     err_net = np.abs(1.0 / net[inner] - 2.0) / 2.0
     err_full = np.abs(1.0 / full.predict(*scene)[inner] - 2.0) / 2.0
     assert np.mean(err_full < 0.05) > 0.95 > np.mean(err_net < 0.05)
+
+
+def test_the_rule_takes_the_first_tier_whose_residual_bound_the_image_is_under() -> None:
+    from mvdepth_cli.methods import HYBRID_RULE, Hybrid
+
+    bounds = [t.below for t in HYBRID_RULE]
+    assert bounds == sorted(bounds) and bounds[-1] == float("inf") and HYBRID_RULE[-1].window == 0
+    assert [t.window for t in HYBRID_RULE] == sorted((t.window for t in HYBRID_RULE), reverse=True)
+    auto = Hybrid()
+    for i, tier in enumerate(HYBRID_RULE):
+        low = 0.0 if i == 0 else HYBRID_RULE[i - 1].below
+        assert auto.tier(low) == tier  # a bound belongs to the next tier
+        if np.isfinite(tier.below):
+            assert auto.tier(np.nextafter(tier.below, 0.0)) == tier
+        assert auto.choice(low) == (tier.window, tier.p2)
+    # what is given wins over the rule; band None is no band, "auto" the tier's
+    fixed = Hybrid(window=3, p2=4.0, band=None).tier(0.0)
+    assert (fixed.window, fixed.p2, fixed.band) == (3, 4.0, None)
+    assert Hybrid(band=0.2).tier(0.0).band == 0.2 and Hybrid(band="auto").tier(0.0).band == HYBRID_RULE[0].band
+    info = auto.info()["hybrid_rule"]
+    assert [t["window"] for t in info["tiers"]] == [t.window for t in HYBRID_RULE]
+    assert info["tiers"][-1]["below_residual"] is None
+    with pytest.raises(Exception, match="band"):
+        Hybrid(band="wide")
