@@ -2,13 +2,15 @@
 """How the hybrid's windows were chosen: candidates on generated scenes of their own seeds.
 
 Runs the shipped network once per scene (320x256, two measurement frames, scenes from seed
-30,000,000 on: no training run, test or other benchmark uses them) in four kinds: ordinary (sensor
-noise, blur, vignetting, exposure change, as in training) and clean renderings, each also with the
+30,000,000 on: no training run, test or other benchmark uses them) in six kinds: ordinary (sensor
+noise, blur, vignetting, exposure change, as in training), light (the same effects at 20 %:
+`SceneGenerator(sensor=0.2)`) and clean renderings, each also with the
 measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
 and 5 mm of translation per axis, one sigma; the images rendered from the true poses), then the
 refinement (`refine.hybrid_refine`) with every candidate (window, P2), and per
-image the rule "candidate A where the residual of the network's cost volume
-(`classical.hybrid_statistics`) is below t, else candidate B". A candidate: window (planes either
+image the rules "candidate A where the residual of the network's cost volume
+(`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", windows narrowing
+from tier to tier. A candidate: window (planes either
 side of the network's estimate), P2 (x the cost spread) and band (the network's value kept where
 the refined one is more than band x it away; - = none). The rule of choice, fixed before:
 no worse than the network alone on any of L1-rel, L1-inv and C.P. on any kind, then the highest
@@ -36,9 +38,11 @@ from mvdepth_cli.synthetic import SceneGenerator
 
 FIRST_SEED = 30_000_000
 CANDIDATES = [(0, 16.0, None), (2, 16.0, None), (3, 16.0, None), (5, 8.0, None), (7, 8.0, None), (2, 16.0, 0.3),
-              (3, 16.0, 0.3), (5, 8.0, 0.3), (7, 8.0, 0.2), (7, 8.0, 0.3), (7, 8.0, 0.5)]
-THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35)
-KINDS = ("ordinary", "clean", "ordinary+pose", "clean+pose")
+              (3, 16.0, 0.3), (3, 8.0, 0.3), (5, 8.0, 0.3), (5, 8.0, 0.5), (7, 8.0, 0.2), (7, 8.0, 0.3),
+              (7, 8.0, 0.5)]
+THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")
+LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
 POSE_NOISE = (0.2, 0.005)  # degrees of rotation, metres of translation per axis (one sigma)
 
 
@@ -54,11 +58,13 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator) -> np.ndarra
 def candidate_name(window: int, p2: float, band: float | None) -> str:
     return f"w{window}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}"
 KEYS = ("l1_rel", "l1_inv", "cp")
+PREVIOUS = "w7/P2=8/band=0.5 if residual < 0.35 else w0/P2=16/band=-"  # the rule of the previous release
 
 
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor) -> list[dict]:
     """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
-    gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"))
+    gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"),
+                         sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0)
     rows = []
     for i in tqdm(range(n), desc=kind, unit="scene"):
         s = gen.sample(FIRST_SEED + i)
@@ -86,29 +92,65 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor) -> list[dict]:
     return rows
 
 
+def window_of(name: str) -> int:
+    return int(name[1:].split("/")[0])
+
+
+def tiered_rules(rows: list[dict], fixed: list[str]) -> dict[str, dict[str, list[float]]]:
+    """Mean metrics per kind of every rule "A if residual < t1 [else B if residual < t2] else C" with
+    windows narrowing tier by tier (the widest for the cleanest images)."""
+    by_kind = {kind: ([r for r in rows if r["kind"] == kind]) for kind in KINDS}
+    residual = {k: np.array([r["residual"] for r in rs]) for k, rs in by_kind.items()}
+    values = {k: {n: np.array([r[n] for r in rs]) for n in fixed} for k, rs in by_kind.items()}
+    rules: list[tuple[list[tuple[float, str]], str]] = []
+    for wide, narrow in itertools.product(fixed, fixed):
+        if window_of(wide) <= window_of(narrow):
+            continue
+        rules += [([(t, wide)], narrow) for t in THRESHOLDS]
+        for mid in fixed:
+            if window_of(wide) > window_of(mid) > window_of(narrow):
+                rules += [([(t1, wide), (t2, mid)], narrow) for t1, t2 in itertools.combinations(THRESHOLDS, 2)]
+    out = {}
+    for tiers, last in rules:
+        name = "".join(f"{c} if residual < {t:g} else " for t, c in tiers) + last
+        entry = {}
+        for k in KINDS:
+            chosen, left = np.zeros((len(residual[k]), 3)), np.ones(len(residual[k]), bool)
+            for t, c in tiers:
+                take = left & (residual[k] < t)
+                chosen[take], left = values[k][c][take], left & ~take
+            chosen[left] = values[k][last][left]
+            entry[k] = chosen.mean(0).tolist()
+        out[name] = entry
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=60)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--rows", type=Path, default=None,
+                        help="Per-scene metrics: read from this file if it exists (the rules only are redone), "
+                             "else written to it.")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    net = Predictor(method="network", threads=args.threads)
-    sgm = Predictor(method="sgm", threads=args.threads)
-    rows = [r for kind in KINDS for r in scene_rows(kind, args.scenes, net, sgm)]
+    if args.rows and args.rows.is_file():
+        rows = json.loads(args.rows.read_text())
+    else:
+        net = Predictor(method="network", threads=args.threads)
+        sgm = Predictor(method="sgm", threads=args.threads)
+        rows = [r for kind in KINDS for r in scene_rows(kind, args.scenes, net, sgm)]
+        if args.rows:
+            args.rows.write_text(json.dumps(rows))
     fixed = [candidate_name(*c) for c in CANDIDATES]
     table: dict[str, dict[str, list[float]]] = {}
     for name in ["network", "sgm", *fixed]:
         table[name] = {kind: np.mean([r[name] for r in rows if r["kind"] == kind], 0).tolist()
                        for kind in KINDS}
-    for wide, narrow, t in itertools.product(fixed, fixed, THRESHOLDS):
-        if int(wide[1:].split("/")[0]) <= int(narrow[1:].split("/")[0]):  # the wide window for clean images
-            continue
-        name = f"{wide} if residual < {t:g} else {narrow}"
-        table[name] = {kind: np.mean([r[wide] if r["residual"] < t else r[narrow] for r in rows if r["kind"] == kind],
-                                     0).tolist() for kind in KINDS}
+    table.update(tiered_rules(rows, fixed))
     net_row = table["network"]
 
     def allowed(entry: dict[str, list[float]]) -> bool:
@@ -119,14 +161,16 @@ def main() -> None:
         return float(np.mean([entry[k][2] for k in KINDS]))
 
     ranked = sorted(table.items(), key=lambda kv: -mean_cp(kv[1]))
-    print(f"{'candidate':62s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in KINDS) + "   mean C.P.")
-    shown = 0
+    width = max(len(name) for name, e in ranked[:200])
+    print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in KINDS) + "   mean C.P.")
+    shown, listed = 0, set()
     for name, e in ranked:
-        if name in ("network", "sgm") or name in fixed or (allowed(e) and shown < 15):
+        if name in ("network", "sgm", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
             shown += name not in ("network", "sgm") and name not in fixed
-            print(f"{name:62s} {'ok' if allowed(e) else '--':4s}  "
+            listed.add(name)
+            print(f"{name:{width}s} {'ok' if allowed(e) else '--':4s}  "
                   + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in KINDS) + f"   {mean_cp(e):6.2f}")
-    best = next(name for name, e in ranked if allowed(e) and name != "network")
+    best = next((name for name, e in ranked if allowed(e) and name != "network"), "network")
     residuals = {kind: np.percentile([r["residual"] for r in rows if r["kind"] == kind], [5, 50, 95]).tolist()
                  for kind in KINDS}
     print(f"chosen by the rule: {best}")
@@ -134,7 +178,9 @@ def main() -> None:
     print(f"{len(rows)} scenes in {time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.write_text(json.dumps({"first_seed": FIRST_SEED, "scenes_per_kind": args.scenes, "chosen": best,
-                                         "residual_percentiles": residuals, "table": table}, indent=1))
+                                         "residual_percentiles": residuals,
+                                         "table": {n: e for n, e in table.items()
+                                                   if n in ("network", "sgm", *fixed) or n in listed}}, indent=1))
 
 
 if __name__ == "__main__":
