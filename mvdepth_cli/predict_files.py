@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .cameras_io import CameraRecord, add_folder_camera
 from .depth_io import read_rgb
 from .errors import DepthPngRangeWarning, MvdepthError, MvdepthWarning, NoBaselineWarning, file_error
-from .outputs import FrameOutputs, ensure_out_dir, png_range_note, write_frame_outputs
+from .outputs import FrameOutputs, ensure_out_dir, output_paths, png_range_note, write_frame_outputs
 from .parsers import pose_file_has_quaternions, read_intrinsics, read_poses
 from .predictor import DEFAULT_METHOD, Predictor
 from .geometry import POSE_CONVENTIONS, POSE_DIRECTIONS, to_opencv_c2w
@@ -68,7 +69,8 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
                   weights: Path | None = None, device: str = "cpu", precision: str = "fp32", method: str = DEFAULT_METHOD,
                   depth_scale: float = 5000.0, predictor: Predictor | None = None, pose_convention: str = "opencv",
                   pose_direction: str = "c2w") -> PredictResult:
-    """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png in out_dir.
+    """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png in out_dir,
+    and adds the reference's camera to out_dir's cameras.json and trajectory.txt (`cameras_io`).
     pose_convention / pose_direction: how the pose file holds its poses (`geometry.to_opencv_c2w`)."""
     if not meas:
         raise MvdepthError("give at least one measurement image after the reference image")
@@ -99,6 +101,9 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
         warnings.warn(message, MvdepthWarning, stacklevel=2)
     out_dir = ensure_out_dir(out_dir)
     outputs = write_frame_outputs(out_dir, paths[0].stem, inv, depth_scale)
+    stem = paths[0].stem
+    add_folder_camera(out_dir, CameraRecord(stem, inv.shape[1], inv.shape[0], Ks[0], world_T_cams[0]),
+                      lambda s: all(p.is_file() for p in output_paths(out_dir, s)))
     if outputs.n_clipped:
         warnings.warn(f"{outputs.depth_png}: {outputs.n_clipped} pixels have depths {png_range_note(depth_scale)} "
                       "and were written as 0 (invalid); the EXR keeps them", DepthPngRangeWarning, stacklevel=2)

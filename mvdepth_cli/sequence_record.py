@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import StagedFile
+from .cameras_io import CameraRecord, camera_units, frame_timestamp, write_folder_cameras
 from .datasets import Sequence
 from .depth_io import PlyStream, inverse_to_depth, write_ply
 from .errors import MvdepthError, file_error
@@ -134,6 +135,7 @@ class FrameRecorder:
         self.n_predicted = self.n_resumed = self.n_saturated = 0
         self.clipped: list[str] = []
         self._n_jobs = 0
+        self._sizes: list[tuple[int, int, int]] = []  # (frame index, W, H) of the frames recorded: cameras.json
         self._rows = StagedCsv(out / FRAMES_CSV, csv_header(config.measurements, self.scored))
         try:
             self._world = PlyStream(out / WORLD_PLY) if config.point_cloud else None
@@ -162,6 +164,7 @@ class FrameRecorder:
 
     def _record_job(self, job: Job, frame: InFlight) -> None:
         inv, n, unit = frame.inv_depth, self._n_jobs, self.seq.depth_unit_m
+        self._sizes.append((job.index, inv.shape[1], inv.shape[0]))
         if frame.timings is None and unit != 1.0:
             inv = inv / unit  # a resumed frame's EXR holds the written units
         self.stage_s["wait"] += frame.wait_s
@@ -197,9 +200,22 @@ class FrameRecorder:
         """The mean metrics over the frames with ground truth (None without any)."""
         return mean_of_rows(self.rows_nk[self.has_gt]) if self.has_gt.any() else None
 
+    def cameras(self) -> list[CameraRecord]:
+        """The cameras of the frames recorded, in the units their depths are written in (translations
+        over `Sequence.depth_unit_m`), K at the size of their depth maps."""
+        unit, records = self.seq.depth_unit_m, []
+        for i, w, h in self._sizes:
+            f = self.seq.frames[i]
+            world_T_cam = np.array(f.world_T_cam, np.float64)
+            world_T_cam[:3, 3] /= unit
+            records.append(CameraRecord(f.name, w, h, np.array(f.K, np.float64), world_T_cam,
+                                        frame_timestamp(f.name, position(self.seq, i), f.timestamp)))
+        return records
+
     def commit(self) -> None:
-        """Write frames.csv and sequence.points.ply in place (every frame recorded)."""
+        """Write frames.csv, sequence.points.ply, cameras.json and trajectory.txt in place (every frame recorded)."""
         self._rows.commit()
+        write_folder_cameras(self.out, self.cameras(), camera_units(self.seq.depth_unit_m), self.seq.depth_unit_m)
         if self._world is not None:
             self._world.close()
 

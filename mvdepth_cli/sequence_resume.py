@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import stale_temps, write_text
+from .cameras_io import CAMERAS_JSON, TRAJECTORY_TXT, remove_folder_cameras
 from .datasets import Sequence
 from .outputs import OUTPUT_SUFFIXES, output_paths
 from .pointcloud import POINTS_SUFFIX
@@ -22,7 +23,8 @@ OUTPUT_SETTINGS = ("min_angle_deg", "min_baseline_m", "measurements", "depth_sca
 
 def remove_stale_temps(out_dir: Path) -> int:
     """Delete temporary files (`.NAME.XXXXXXXX.tmp`) a killed run left for outputs of ours; returns how many."""
-    stale = stale_temps(out_dir, (*OUTPUT_SUFFIXES, POINTS_SUFFIX, FRAMES_CSV, SUMMARY_JSON, TIMING_JSON, RUN_STATE))
+    stale = stale_temps(out_dir, (*OUTPUT_SUFFIXES, POINTS_SUFFIX, FRAMES_CSV, SUMMARY_JSON, TIMING_JSON, RUN_STATE,
+                                    CAMERAS_JSON, TRAJECTORY_TXT))
     for path in stale:
         path.unlink(missing_ok=True)
     return len(stale)
@@ -57,7 +59,8 @@ def claim_folder(out: Path, settings: dict, model: dict, inputs: str,
     same: True when an earlier run recorded the same (its frames may be resumed), False when it
     recorded others, None when none did. Unless True, the frame files of `stems` already there are
     deleted before the new record is written (`removed` of them), so that an interrupted rerun can
-    never pass an earlier run's frames off as its own; why: what differs ("" when the same)."""
+    never pass an earlier run's frames off as its own (cameras.json and trajectory.txt go with them);
+    why: what differs ("" when the same)."""
     # why a precision was chosen does not change the frames: an "auto" run resumes an "fp32" one
     record = {"settings": {k: settings[k] for k in OUTPUT_SETTINGS},
               "model": {k: v for k, v in model.items() if k != "precision_reason"}, "inputs": inputs}
@@ -81,5 +84,6 @@ def claim_folder(out: Path, settings: dict, model: dict, inputs: str,
     stale = [p for stem in stems for p in (*output_paths(out, stem), out / f"{stem}{POINTS_SUFFIX}") if p.is_file()]
     for path in stale:
         path.unlink(missing_ok=True)
+    remove_folder_cameras(out)  # they described the frames just removed; the run writes its own at the end
     write_text(out / RUN_STATE, key)
     return (None if before is None else False), why, len(stale)

@@ -248,7 +248,8 @@ def test_predict_outputs_are_byte_identical_across_runs(scene: dict, tmp_path: P
                     "--out", out, *extra]
             assert invoke(*args).exit_code == 0
             runs.append({p.name: p.read_bytes() for p in sorted(out.iterdir())})
-        assert sorted(runs[0]) == ["ref.depth.png", "ref.invdepth.exr", "ref.preview.png"]
+        assert sorted(runs[0]) == ["cameras.json", "ref.depth.png", "ref.invdepth.exr", "ref.preview.png",
+                                   "trajectory.txt"]
         assert runs[0] == runs[1], label
 
 

@@ -18,12 +18,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from mvdepth_cli.cameras_io import read_cameras
 from mvdepth_cli.cli import cli
 from mvdepth_cli.datasets import open_sequence
 from mvdepth_cli.depth_io import read_depth_png, read_exr
 from mvdepth_cli.geometry import make_K, plane_homographies, pose_from_tq, relative_pose, rot_to_quat
 from mvdepth_cli.metrics import FRAME_KEYS, depth_metrics, mean_metrics
 from mvdepth_cli.outputs import LOCK_NAME
+from mvdepth_cli.parsers import read_trajectory
 from mvdepth_cli.pointcloud import PlyStream, frame_points, world_points
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.sequence import RUN_STATE, Job, Prefetcher, mean_of_rows, remove_stale_temps, run_sequence
@@ -114,7 +116,8 @@ def test_run_writes_every_expected_file(reference) -> None:
     assert "metrics over 12 frames" in result.output
     per_frame = (".invdepth.exr", ".depth.png", ".preview.png", ".points.ply")
     expected = {f"{n}{s}" for n in NAMES[2:14] for s in per_frame}
-    expected |= {"frames.csv", "summary.json", "timing.json", "sequence.points.ply", RUN_STATE}
+    expected |= {"frames.csv", "summary.json", "timing.json", "sequence.points.ply", RUN_STATE, "cameras.json",
+                 "trajectory.txt"}
     assert set(os.listdir(out)) == expected  # frames 0 and 1 skipped; no temporary file left
     inv = read_exr(out / "00005.invdepth.exr")
     assert inv.shape == (H, W) and np.isfinite(inv).all()
@@ -128,6 +131,20 @@ def test_run_writes_every_expected_file(reference) -> None:
     timing = json.loads((out / "timing.json").read_text())
     assert timing["n_predicted"] == 12 and timing["frames_per_second"] > 0
     assert set(timing["stages_ms"]) == {"load", "wait", "cost_volume", "network", "write", "metrics", "points"}
+
+
+def test_cameras_describe_the_processed_frames_with_the_poses_and_K_used(reference, hand_folder: Path) -> None:
+    out = reference[0]
+    cams = read_cameras(out)
+    assert [c.stem for c in cams] == NAMES[2:14]  # the frames with depth in the folder, in order
+    poses = hand_path()
+    for k, cam in enumerate(cams, start=2):
+        assert (cam.width, cam.height) == (W, H)
+        np.testing.assert_allclose(cam.K, K, atol=1e-9)
+        np.testing.assert_allclose(cam.world_T_cam, poses[k], atol=1e-9)
+    stamps, trajectory = read_trajectory(out / "trajectory.txt")
+    assert list(stamps) == list(range(2, 14))  # their index in the recording
+    np.testing.assert_allclose(trajectory[3], poses[5], atol=1e-7)
 
 
 def test_measurement_frames_follow_the_thresholds(reference, hand_folder: Path, weights: Path, tmp_path: Path) -> None:
@@ -198,7 +215,7 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
         run_sequence(hand_folder, out, weights=weights, predictor=predictor, point_cloud=True, progress=False)
     left = sorted(os.listdir(out))
     assert len([n for n in left if n.endswith(".invdepth.exr")]) == 5
-    assert not any(n.endswith(".tmp") or n in ("frames.csv", "summary.json") for n in left), left
+    assert not any(n.endswith(".tmp") or n in ("frames.csv", "summary.json", "cameras.json") for n in left), left
     # max_frames stops the same way, without an exception
     stopped = run_sequence(hand_folder, out, weights=weights, point_cloud=True, progress=False, max_frames=2,
                            precision="auto")
@@ -208,11 +225,15 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
     result = invoke("sequence", hand_folder, "--out", out, "--weights", weights, "--point-cloud")
     assert result.exit_code == 0, result.output
     assert "(7 already done)" in result.output
-    for name in ("frames.csv", "summary.json", "sequence.points.ply", "00009.invdepth.exr"):
+    for name in ("frames.csv", "summary.json", "sequence.points.ply", "00009.invdepth.exr", "cameras.json",
+                 "trajectory.txt"):
         assert (out / name).read_bytes() == (reference[0] / name).read_bytes(), name
-    # a run with another method does not take these frames as its own
+    # a run with another method does not take these frames as its own, nor keeps their cameras
+    stopped = run_sequence(hand_folder, out, method="planesweep", progress=False, every=6, max_frames=1)
+    assert not stopped.complete and not (out / "cameras.json").exists()
     again = run_sequence(hand_folder, out, method="planesweep", progress=False, every=6)
-    assert again.n_resumed == 0 and again.n_predicted == 2
+    assert again.n_resumed == 1 and again.n_predicted == 1
+    assert [c.stem for c in read_cameras(out)] == ["00006", "00012"]
     redo = invoke("sequence", hand_folder, "--out", out, "--weights", weights, "--no-resume")
     assert redo.exit_code == 0 and json.loads((out / "timing.json").read_text())["n_resumed"] == 0
 
@@ -406,6 +427,7 @@ def test_tum_frames_without_pose_are_counted_and_listed(hand_folder: Path, weigh
     rows = read_rows(out)
     assert rows["100.500000"]["measurement_1"] == "100.400000" and rows["100.500000"]["measurement_2"] == "100.000000"
     assert "l1_rel" not in rows["100.500000"]  # no depth.txt: no metrics columns
+    np.testing.assert_allclose(read_trajectory(out / "trajectory.txt")[0], [100.4, 100.5], atol=1e-9)  # TUM times
     assert summary["metrics"] is None
 
 

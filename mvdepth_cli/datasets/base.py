@@ -32,6 +32,7 @@ class Frame:
     depth_invalid: tuple[int, ...] = (0,)
     position: int | None = None  # its place in the recording, frames left out (no pose) counted; None = its index
     undistort: Undistortion | None = None  # a distorted camera's remap to the pinhole K (applied when read)
+    timestamp: float | None = None  # capture time (s) where the layout has one (TUM), for trajectory.txt
 
 
 @dataclass

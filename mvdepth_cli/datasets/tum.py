@@ -74,7 +74,8 @@ def read(folder: Path, intrinsics: str | Path | None = None) -> Sequence:
         frames.append(Frame(
             name=stem, image_path=folder / name,
             depth_path=folder / depth_names[i] if i in depth_names else None,
-            world_T_cam=poses[pose_of[i]], K=K.copy(), depth_scale=DEPTH_SCALE, depth_invalid=(0,)))
+            world_T_cam=poses[pose_of[i]], K=K.copy(), depth_scale=DEPTH_SCALE, depth_invalid=(0,),
+            timestamp=t))
     if skipped:
         notes.append(f"{len(skipped)} of {len(rgb)} colour frames have no pose and are skipped")
     seq = Sequence(name=folder.resolve().name, format=NAME, root=folder, frames=frames,
