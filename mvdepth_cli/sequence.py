@@ -77,7 +77,7 @@ class SequenceResult:
 
 def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig | None = None, *,
                  predictor: Predictor | None = None, log: Callable[[str], None] | None = None,
-                 **settings: object) -> SequenceResult:
+                 on_frame: Callable[[], object] | None = None, **settings: object) -> SequenceResult:
     """Depth maps of a posed sequence folder into `out_dir` (see the module docstring).
 
     config: the run's settings (`SequenceConfig`); `settings`, its fields as keywords
@@ -86,7 +86,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig
     last one reaches `min_angle` / `min_baseline`; a frame uses the `measurements` most recent ones
     before it (those at its own position left out). `predictor`: reuse a loaded one (then the
     config's weights / method / device / precision are ignored). `log`: gets the reader's notes.
-    The files do not depend on `workers`.
+    `on_frame`: called once per processed frame (predicted or resumed), e.g. for a caller's progress
+    bar. The files do not depend on `workers`.
     """
     t_start = time.perf_counter()
     config = replace(config or SequenceConfig(), **settings)
@@ -105,7 +106,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig
             say(f"removed {n_stale} temporary files left by an interrupted run in {out}")
         t_setup = time.perf_counter()
         plan = _claim(out, seq, plan, config, model, say)
-        recorder, complete, write_s = _execute(out, seq, plan, config, predictor)
+        recorder, complete, write_s = _execute(out, seq, plan, config, predictor, on_frame)
         skipped = _reader_skipped(seq) + [(seq.frames[s.index].name, s.reason) for s in plan.skips]
         if not complete:
             return SequenceResult(out, seq.format, recorder.n_predicted, recorder.n_resumed, skipped, None,
@@ -173,8 +174,8 @@ def _claim(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig,
     return plan
 
 
-def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig,
-             predictor: Predictor) -> tuple[FrameRecorder, bool, float]:
+def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig, predictor: Predictor,
+             on_frame: Callable[[], object] | None = None) -> tuple[FrameRecorder, bool, float]:
     """Every step of the plan through the executor into a recorder -> (recorder, complete, write s)."""
     workers, threads = plan_workers(predictor.device, config.workers)
 
@@ -187,7 +188,8 @@ def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfi
     near_m, far_m = predictor.settings.min_depth, predictor.settings.max_depth
     executor = OrderedExecutor(seq, plan.steps, out, predict, workers, threads, config.max_frames)
     with tqdm(total=len(plan.jobs), unit="frame", desc=seq.name, disable=not config.progress, file=sys.stderr) as bar:
-        recorder = FrameRecorder(seq, plan, config, out, near_m, far_m, on_frame=lambda: bar.update(1))
+        recorder = FrameRecorder(seq, plan, config, out, near_m, far_m,
+                                 on_frame=lambda: (bar.update(1), on_frame and on_frame()))
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=ConversionWarning)
             warnings.simplefilter("ignore", NoBaselineWarning)  # the plan names frames without a baseline

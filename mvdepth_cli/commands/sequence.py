@@ -1,6 +1,7 @@
 """`mvdepth sequence`: a thin wrapper over `mvdepth_cli.sequence.run_sequence`."""
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import click
@@ -14,9 +15,12 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
 
 
 @click.command("sequence")
-@click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+@click.argument("folders", nargs=-1, required=True, type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Output folder (created if needed).")
+              help="Output folder (created if needed); with several FOLDERs (or --recursive) each sequence goes "
+                   "into OUT/<name>/, with OUT/summary.json and OUT/sequences.csv over all of them.")
+@click.option("--recursive", is_flag=True,
+              help="Each FOLDER holds sequence folders (at any depth): run every sequence found below it.")
 @click.option("--format", "layout", type=click.Choice(FORMATS), default="auto", show_default=True,
               help="Folder layout; auto recognises each and says which it chose.")
 @click.option("--intrinsics", default=None, help="K file (9 numbers or fx fy cx cy) or TUM preset fr1/fr2/fr3; "
@@ -53,10 +57,10 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="Frames predicted at once [default: 2 on a CPU with 2+ cores, each with half of the threads; "
                    "1 on a GPU]. The files do not depend on it.")
 @click.option("--quiet", is_flag=True, help="No progress bar or notes.")
-def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, weights: Path | None, method: str,
-            min_angle: float, min_baseline: float, measurements: int, every: int, device: str, precision: str,
-            no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None, quiet: bool,
-            pose_convention: str, pose_direction: str, images: Path | None, scale: float | None) -> None:
+def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: str, intrinsics: str | None,
+            weights: Path | None, method: str, min_angle: float, min_baseline: float, measurements: int, every: int,
+            device: str, precision: str, no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None,
+            quiet: bool, pose_convention: str, pose_direction: str, images: Path | None, scale: float | None) -> None:
     """Depth maps for every frame of a posed sequence FOLDER (TUM RGB-D, 7-Scenes, DeepVideoMVS/ScanNet
     export, Nerfstudio transforms.json, COLMAP model, or images with a pose file), choosing measurement
     frames as the paper's system does.
@@ -64,17 +68,29 @@ def command(folder: Path, out_dir: Path, layout: str, intrinsics: str | None, we
     Writes S.invdepth.exr, S.depth.png, S.preview.png per frame, and frames.csv, summary.json,
     timing.json in --out. A rerun resumes: frames already complete are not recomputed.
 
+    Several FOLDERs, or --recursive: every sequence into OUT/<name>/ (a name shared by several folders:
+    the later ones get -2, -3, ...), then OUT/summary.json and OUT/sequences.csv; under torchrun or a
+    Slurm array each process takes its share of the sequences.
+
     Example: mvdepth sequence rgbd_dataset_freiburg1_desk --out desk_depth
     """
     from ..sequence import SUMMARY_JSON, run_sequence
 
     say = (lambda _msg: None) if quiet else (lambda msg: click.echo(msg, err=True))
-    result = run_sequence(folder, out_dir, format=layout, intrinsics=intrinsics, weights=weights, method=method,
-                          min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
-                          device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
-                          depth_scale=depth_scale, progress=not quiet, log=say,
-                          workers=workers, pose_convention=pose_convention, pose_direction=pose_direction,
-                          images=images, scale=scale)
+    if recursive or len(folders) > 1:
+        from .many import run_many
+
+        run = functools.partial(run_many, folders, recursive, say)
+    else:
+        run = functools.partial(run_sequence, folders[0], log=say)
+    result = run(out_dir, format=layout, intrinsics=intrinsics, weights=weights, method=method,
+                 min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
+                 device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
+                 depth_scale=depth_scale, progress=not quiet,
+                 workers=workers, pose_convention=pose_convention, pose_direction=pose_direction,
+                 images=images, scale=scale)
+    if result is None:  # several sequences: run_many has reported them
+        return
     counts, timing = result.summary["counts"], result.timing
     resumed = f" ({result.n_resumed} already done)" if result.n_resumed else ""
     no_pose = f" ({counts['without_pose']} without a pose)" if counts["without_pose"] else ""
