@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from .checkpoint import DEFAULT_WEIGHTS
 from .datasets import Sequence
 from .metrics import FRAME_KEYS
@@ -55,9 +56,10 @@ def _sha256_16(path: Path) -> str:
 
 
 def model_info(predictor: Predictor, weights: str | Path | None, own_predictor: bool) -> dict:
-    """What produced the depth maps, without paths: method, weights file name and hash, settings."""
+    """What produced the depth maps, without paths: method, mvdepth's version, weights file name and
+    hash, settings. (Also the resume record's: frames made by another version are made again.)"""
     s = predictor.settings
-    info: dict = {"method": predictor.method}
+    info: dict = {"method": predictor.method, "mvdepth_version": __version__}
     if predictor.method in NETWORK_METHODS:
         path = Path(weights) if weights is not None else (DEFAULT_WEIGHTS if own_predictor else None)
         digest = _sha256_16(path) if path is not None and path.is_file() else None

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from mvdepth_cli import __version__
 from mvdepth_cli.cameras_io import read_cameras
 from mvdepth_cli.cli import cli
 from mvdepth_cli.datasets import open_sequence
@@ -460,6 +461,7 @@ def test_summary_names_the_default_method_and_the_precision_chosen(reference) ->
     assert model["method"] == "hybrid" and model["hybrid_window"] == "auto"
     assert model["hybrid_rule"]["clean"]["window"] > model["hybrid_rule"]["noisy"]["window"]
     assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")
+    assert model["mvdepth_version"] == __version__ and len(model["weights_sha256"]) == 16  # side by side
 
 
 def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> None:
