@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import click
 
-from . import average, eval, predict, sequence, train
+from . import average, eval, export, fuse, predict, sequence, train
 
-COMMANDS: list[click.Command] = [predict.command, sequence.command, eval.command, train.command, average.command]
+COMMANDS: list[click.Command] = [predict.command, sequence.command, eval.command, train.command, average.command,
+                               fuse.command, export.command]
