@@ -12,7 +12,8 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from functools import partial
 
 import cv2
@@ -26,12 +27,17 @@ IMAGE_MEAN = 81.0
 IMAGE_STD = 35.0
 _WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 _CV_THREADS_LOCK = threading.Lock()
+_CV_SWEEPS = 0  # OpenCV sweeps running now (their warps with OpenCV's own threads off)
+_CV_THREADS = 1  # OpenCV's thread count before the first of them, restored after the last
 
 
 def _reset_after_fork() -> None:
-    """A forked child may inherit the lock held: start afresh."""
-    global _CV_THREADS_LOCK
+    """A forked child may inherit the lock held, and no sweep runs in it: start afresh."""
+    global _CV_THREADS_LOCK, _CV_SWEEPS
     _CV_THREADS_LOCK = threading.Lock()
+    if _CV_SWEEPS:
+        _CV_SWEEPS = 0
+        cv2.setNumThreads(_CV_THREADS)
 
 
 if hasattr(os, "register_at_fork"):
@@ -89,8 +95,9 @@ def cost_volume_fast(
     planes_last: the (D, H, W) result is a view of (H, W, D) memory (`cost.transpose(1, 2, 0)` is
     C-contiguous), the layout of a channels_last network input; out_dhw: optional float32 (D, H, W)
     array of that layout to fill. threads: the work is split over this many threads (None =
-    `cv2.getNumThreads()`); OpenCV's own threading is off meanwhile, as parallelising each small
-    warp costs more than it gains (and stalls on a busy machine).
+    OpenCV's thread count); OpenCV's own threading is off meanwhile (`opencv_single_threaded`: the
+    same numbers whatever runs beside it), as parallelising each small warp costs more than it gains
+    (and stalls on a busy machine).
     """
     if len(meas_list_hw3) == 0 or len(meas_list_hw3) != len(homs_list_d33):
         raise ValueError("need one (D, 3, 3) homography stack per measurement image, and at least one image")
@@ -105,7 +112,7 @@ def cost_volume_fast(
         if out_dhw.shape != (n_planes, h, w) or out_dhw.dtype != np.float32 or not cost.flags.c_contiguous:
             raise ValueError(f"out_dhw must be float32 {(n_planes, h, w)}, C-contiguous "
                              f"{'as (H, W, D)' if planes_last else ''}, got {out_dhw.dtype} {out_dhw.shape}")
-    workers = max(1, min(cv2.getNumThreads() if threads is None else int(threads), n_planes))
+    workers = max(1, min(opencv_threads() if threads is None else int(threads), n_planes))
     kernel = native.kernel("cost_rows")
 
     def run_opencv() -> None:
@@ -190,20 +197,43 @@ def _cost_native(kernel: Callable[..., None], ref_hw3: np.ndarray, meas_list_hw3
 
 def _cost_opencv(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_list_d33: Sequence[np.ndarray],
                  cost_dhw: np.ndarray, workers: int) -> np.ndarray:
-    """Fill cost_dhw by OpenCV warps, planes split over workers."""
+    """Fill cost_dhw by OpenCV warps, planes split over workers, OpenCV's own threads off."""
     n_planes = len(cost_dhw)
-    if workers == 1:
-        _sweep_planes(range(n_planes), ref_hw3, meas_list_hw3, homs_list_d33, cost_dhw)
-        return cost_dhw
-    with _CV_THREADS_LOCK:  # one parallel sweep at a time: cv2's thread count is process-wide
-        cv_threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        try:
+    with opencv_single_threaded():
+        if workers == 1:
+            _sweep_planes(range(n_planes), ref_hw3, meas_list_hw3, homs_list_d33, cost_dhw)
+        else:
             native.run_parallel([partial(_sweep_planes, range(k, n_planes, workers), ref_hw3, meas_list_hw3,
                                          homs_list_d33, cost_dhw) for k in range(workers)])
-        finally:
-            cv2.setNumThreads(cv_threads)
     return cost_dhw
+
+
+@contextmanager
+def opencv_single_threaded() -> Iterator[None]:
+    """OpenCV's own threading off (its thread count is process-wide) while any sweep of warps runs,
+    restored when the last one ends. A warp's numbers depend on how OpenCV splits it into stripes
+    (1 or 2 of its threads: a float32 step apart at a few pixels of a volume), and its busy pool runs a
+    second thread's call in one stripe: frames predicted at once would differ from run to run."""
+    global _CV_SWEEPS, _CV_THREADS
+    with _CV_THREADS_LOCK:
+        if _CV_SWEEPS == 0:
+            _CV_THREADS = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+        _CV_SWEEPS += 1
+    try:
+        yield
+    finally:
+        with _CV_THREADS_LOCK:
+            _CV_SWEEPS -= 1
+            if _CV_SWEEPS == 0:
+                cv2.setNumThreads(_CV_THREADS)
+
+
+def opencv_threads() -> int:
+    """OpenCV's thread count as set by the caller, also while sweeps have it at 1: the default split of
+    the work (threads=None), which should not depend on another thread's sweep."""
+    with _CV_THREADS_LOCK:
+        return _CV_THREADS if _CV_SWEEPS else cv2.getNumThreads()
 
 
 def sample_grid(homs_bd33: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -254,7 +284,7 @@ def planes_last_copy(cost_dhw: np.ndarray, threads: int | None = None) -> np.nda
     cost_dhw = np.ascontiguousarray(cost_dhw, dtype=np.float32)
     out_hwd = np.empty((h, w, d), np.float32)
     out_nd = out_hwd.reshape(h * w, d)
-    workers = cv2.getNumThreads() if threads is None else int(threads)
+    workers = opencv_threads() if threads is None else int(threads)
 
     def rows(r0: int, r1: int) -> None:
         cv2.transpose(cost_dhw[:, r0:r1].reshape(d, -1), dst=out_nd[r0 * w:r1 * w])

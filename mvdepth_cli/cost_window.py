@@ -9,11 +9,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from functools import partial
 
-import cv2
 import numpy as np
 
 from . import native
-from .cost_volume import cost_volume_fast, padded_images
+from .cost_volume import cost_volume_fast, opencv_threads, padded_images
 
 
 def affine_homographies(homs_list_d33: Sequence[np.ndarray],
@@ -67,7 +66,7 @@ def cost_volume_window(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray],
         return window_costs(cost_volume_fast(ref_hw3, meas_list_hw3, homs_list_d33, threads=threads), lo, k)
     ref4, padded = padded_images(ref_hw3, meas_list_hw3)
     out = np.empty((h, w, k), np.float32)
-    workers = max(1, cv2.getNumThreads() if threads is None else int(threads))
+    workers = max(1, opencv_threads() if threads is None else int(threads))
     native.run_parallel([partial(kernel, ref4, padded, *affine, lo, out, n_planes, h, w, k, y0, y1)
                          for y0, y1 in native.spans(h, workers)])
     return out

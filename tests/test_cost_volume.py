@@ -176,3 +176,38 @@ def test_cost_volume_takes_the_measured_path_and_both_give_the_same_volume(monke
     other = cv.cost_volume_fast(ref, [meas], [homs], threads=1)
     assert ran[-1] != choice
     np.testing.assert_allclose(other, first, atol=1e-5)
+
+
+def test_opencv_warps_give_the_same_volume_whatever_runs_beside_them() -> None:
+    # OpenCV's warps differ by a float32 step at a few pixels with 1 or 2 of its own threads, and its
+    # busy pool runs a second thread's call in one stripe: the sweep keeps OpenCV's threading off,
+    # so a volume does not depend on OpenCV's setting or on a volume made at the same time
+    import threading
+
+    import cv2
+
+    rng = np.random.default_rng(0)
+    h, w = 128, 160  # a size where 1 and 2 OpenCV threads warp differently (31 samples of 64 planes)
+    ref_n, meas_n = (rng.normal(size=(h, w, 3)).astype(np.float32) for _ in range(2))
+    K = np.array([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1.0]])
+    T = pose_from_tq([0.2, -0.05, 0.03], [0.02, 0.04, -0.01, 1.0])
+    homs = [plane_homographies(K, K, T, inverse_depth_planes(64, 0.5, 50.0))]
+    before = cv2.getNumThreads()
+    try:
+        with native.using(False):
+            cv2.setNumThreads(1)
+            reference = cost_volume_fast(ref_n, [meas_n], homs, threads=1)
+            cv2.setNumThreads(2)
+            volumes = {}
+            runs = [threading.Thread(target=lambda k=k: volumes.setdefault(k, cost_volume_fast(
+                ref_n, [meas_n], homs, threads=1 + k))) for k in range(2)]
+            for run in runs:
+                run.start()
+            for run in runs:
+                run.join()
+            alone = cost_volume_fast(ref_n, [meas_n], homs, threads=1)
+        assert cv2.getNumThreads() == 2  # restored after the sweeps
+    finally:
+        cv2.setNumThreads(before)
+    for volume in (alone, *volumes.values()):
+        np.testing.assert_array_equal(volume, reference)
