@@ -19,7 +19,6 @@ from __future__ import annotations
 import datetime
 import os
 import sys
-import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -27,22 +26,19 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .checkpoint import DEFAULT_WEIGHTS
-from .datasets import READERS, detect_format, open_sequence
 from .errors import MvdepthError
-from .geometry import to_opencv_c2w
 from .outputs import ensure_out_dir
 from .predictor import NETWORK_METHODS, Predictor
-from .sequence import run_sequence
+from .sequence import SequenceResult, run_sequence
 from .sequence_plan import SUMMARY_JSON, SequenceConfig
 from .sequence_report import model_info
-from .sequence_resume import inputs_digest
+from .sequences_find import find_sequences, shares, unique_names
 from .sequences_report import SEQUENCES_CSV, Entry, merge_summary, sequence_done
 from .training.loop import _device, _dist_info
 
 __all__ = ["SEQUENCES_CSV", "SUMMARY_JSON", "Entry", "Launch", "MultiSequenceResult", "find_sequences",
-           "launch_info", "run_sequences", "shares"]
+           "launch_info", "run_sequences", "shares", "unique_names"]
 
-RESERVED = {SUMMARY_JSON, SEQUENCES_CSV}  # OUT's own files: no sequence folder takes their names
 GROUP_TIMEOUT = datetime.timedelta(days=7)  # ranks done early wait for the others at the end
 
 
@@ -61,19 +57,27 @@ class Launch:
 @dataclass
 class MultiSequenceResult:
     """What `run_sequences` did. entries: every folder found (sequences and those skipped);
-    mine: the names of this rank's share; summary: OUT/summary.json's contents when this process
-    wrote it (None when other ranks' sequences were not finished yet)."""
+    mine: the names of this rank's share; results: the `SequenceResult` of each sequence this
+    process ran (not those found finished); summary: OUT/summary.json's contents when this process
+    wrote it (None when other ranks' sequences were not finished yet); failed: {name: why} of the
+    sequences not finished (on all ranks where the summary was written)."""
 
     out_dir: Path
     launch: Launch
     entries: list[Entry]
     mine: list[str]
+    results: dict[str, SequenceResult] = field(default_factory=dict)
     summary: dict | None = None
     failed: dict[str, str] = field(default_factory=dict)
 
     @property
     def merged(self) -> bool:
         return self.summary is not None
+
+    @property
+    def skipped(self) -> list[tuple[str, str]]:
+        """(folder, why) of the folders that are not sequences."""
+        return [(e.folder, e.reason) for e in self.entries if e.reason is not None]
 
 
 def launch_info(rank: int | None = None, world_size: int | None = None) -> Launch:
@@ -98,96 +102,6 @@ def launch_info(rank: int | None = None, world_size: int | None = None) -> Launc
     if not 0 <= launch.rank < launch.world_size:
         raise MvdepthError(f"rank {launch.rank} is outside a world of {launch.world_size} processes ({launch.source})")
     return launch
-
-
-def _candidates(folders: Iterable[Path], recursive: bool, layout: str, out: Path) -> list[tuple[Path, str | None]]:
-    """The folders to run, in order, as (folder, None), and those that are not a sequence as (folder,
-    why). recursive: each folder that is not a sequence is searched below (hidden folders and `out`
-    left out); one with no sequence anywhere below it is listed once, as not a sequence."""
-    def is_sequence(d: Path) -> str | None:
-        if layout != "auto":
-            return None if READERS[layout].detect(d) else f"not a {layout} folder"
-        try:
-            detect_format(d)
-        except MvdepthError as e:
-            return str(e).removeprefix(f"{d}: ")
-        return None
-
-    def walk(d: Path) -> list[tuple[Path, str | None]]:
-        if (why := is_sequence(d)) is None:
-            return [(d, None)]
-        subs = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".") and p.resolve() != out)
-        found = [walk(p) for p in subs]
-        if not any(why_sub is None for items in found for _, why_sub in items):
-            return [(d, "no sequence in it or below it" if subs else why)]
-        return [item for items in found for item in items]
-
-    out_list: list[tuple[Path, str | None]] = []
-    for folder in folders:
-        folder = Path(folder)
-        if not folder.is_dir():
-            out_list.append((folder, "not a folder" if folder.exists() else "folder not found"))
-        elif recursive:
-            out_list += walk(folder)
-        else:
-            out_list.append((folder, is_sequence(folder)))
-    return out_list
-
-
-def unique_names(folders: list[Path]) -> list[str]:
-    """Each folder's output name: its own name; where several share one, the first (in the order
-    given: the command line, a recursive search in sorted order) keeps it and the next get `-2`,
-    `-3`, ... (the smallest not taken by any folder's name or an earlier one)."""
-    bases = [f.resolve().name if f.name in ("", ".", "..") else f.name for f in folders]
-    taken = set(bases) | RESERVED
-    used: set[str] = set(RESERVED)
-    names = []
-    for base in bases:
-        name, k = base, 2
-        while name in used:
-            while (name := f"{base}-{k}") in taken or name in used:
-                k += 1
-        used.add(name)
-        names.append(name)
-    return names
-
-
-def find_sequences(folders: Iterable[str | Path], config: SequenceConfig, recursive: bool = False,
-                   out: Path | None = None) -> list[Entry]:
-    """Every folder to run (sequences opened, frames counted, inputs digested) or to list as
-    skipped (not a sequence, or its reader refused it: the one-line reason), in order."""
-    found = _candidates([Path(f) for f in folders], recursive, config.format,
-                        Path(out).resolve() if out is not None else Path("/nonexistent"))
-    names = unique_names([f for f, _ in found])
-    entries = []
-    for (folder, why), name in zip(found, names):
-        if why is not None:
-            entries.append(Entry(name, str(folder), reason=why))
-            continue
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # the run itself says them
-                seq = open_sequence(folder, config.format, config.intrinsics, images=config.images,
-                                    scale=config.scale)
-        except MvdepthError as e:
-            entries.append(Entry(name, str(folder), reason=str(e).removeprefix(f"{folder}: ")))
-            continue
-        for f in seq.frames:  # as run_sequence holds them: the digest of its resume record
-            f.world_T_cam = to_opencv_c2w(f.world_T_cam, config.pose_convention, config.pose_direction)
-        entries.append(Entry(name, str(folder), layout=seq.format, frames=len(seq), inputs=inputs_digest(seq)))
-    return entries
-
-
-def shares(frames: list[int], world_size: int) -> list[list[int]]:
-    """Indices of `frames` (per sequence) for each rank: the longest first to the least loaded rank
-    (ties: the lower rank; equal lengths in the order given), each share then in the order given."""
-    load = [0] * world_size
-    out: list[list[int]] = [[] for _ in range(world_size)]
-    for i in sorted(range(len(frames)), key=lambda i: (-frames[i], i)):
-        rank = min(range(world_size), key=lambda r: (load[r], r))
-        out[rank].append(i)
-        load[rank] += max(frames[i], 1)
-    return [sorted(s) for s in out]
 
 
 def _predictor(config: SequenceConfig, launch: Launch) -> tuple[Predictor, SequenceConfig, dict]:
@@ -236,8 +150,10 @@ def run_sequences(folders: Iterable[str | Path], out_dir: str | Path, config: Se
     predictor, config, model = _predictor(config, launch)
     made_group = _init_group(launch, str(predictor.device))
     try:
-        failed = _run_share(mine, out, config, predictor, model, launch, say)
-        return _finish(entries, out, config, model, launch, failed, [e.name for e in mine], say)
+        results, failed = _run_share(mine, out, config, predictor, model, launch, say)
+        done = _finish(entries, out, config, model, launch, failed, [e.name for e in mine], say)
+        done.results = results
+        return done
     finally:
         if made_group:
             import torch.distributed as dist
@@ -246,19 +162,20 @@ def run_sequences(folders: Iterable[str | Path], out_dir: str | Path, config: Se
 
 
 def _run_share(mine: list[Entry], out: Path, config: SequenceConfig, predictor: Predictor, model: dict,
-               launch: Launch, say: Callable[[str], None]) -> dict[str, str]:
-    """This rank's sequences, one after the other, under one progress bar -> {name: why} of those
-    not finished (failed, or stopped by max_frames)."""
+               launch: Launch, say: Callable[[str], None]) -> tuple[dict[str, SequenceResult], dict[str, str]]:
+    """This rank's sequences, one after the other, under one progress bar -> (the results of those
+    run, {name: why} of those not finished: failed, or stopped by max_frames)."""
     failed: dict[str, str] = {}
+    results: dict[str, SequenceResult] = {}
     tag = f"[rank {launch.rank}] " if launch.world_size > 1 else ""
     bar = tqdm(total=sum(e.frames for e in mine), unit="frame", desc=f"rank {launch.rank}", position=launch.rank,
                disable=not config.progress, file=sys.stderr, dynamic_ncols=True)
-    show = bar.write if config.progress else say
+    show = (lambda msg: bar.write(msg, file=sys.stderr)) if config.progress else say
     try:
         done_frames = 0
         for entry in mine:
             seq_out = out / entry.name
-            if sequence_done(seq_out, entry, config.settings(), model):
+            if config.resume and sequence_done(seq_out, entry, config.settings(), model):
                 show(f"{tag}{entry.name}: already finished")
             else:
                 try:
@@ -269,6 +186,7 @@ def _run_share(mine: list[Entry], out: Path, config: SequenceConfig, predictor: 
                     failed[entry.name] = str(e)
                     show(f"{tag}{entry.name}: failed: {e}")
                 else:
+                    results[entry.name] = result
                     if not result.complete:
                         failed[entry.name] = "stopped before its end (max_frames): rerun to finish it"
                     counts, fps = result.summary.get("counts", {}), result.timing.get("frames_per_second")
@@ -279,7 +197,7 @@ def _run_share(mine: list[Entry], out: Path, config: SequenceConfig, predictor: 
             bar.update(done_frames - bar.n)
     finally:
         bar.close()
-    return failed
+    return results, failed
 
 
 def _finish(entries: list[Entry], out: Path, config: SequenceConfig, model: dict, launch: Launch,

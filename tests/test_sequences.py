@@ -8,8 +8,10 @@ import csv
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -110,6 +112,16 @@ def files_of(folder: Path) -> dict[str, bytes]:
             if p.is_file() and p.name not in ("timing.json", ".mvdepth.lock")}
 
 
+def assert_same_files(out: Path, ref: Path) -> None:
+    """The same files below both, byte for byte but timing.json and sequences.csv's frames per second."""
+    mine, theirs = files_of(out), files_of(ref)
+    assert mine.keys() == theirs.keys()
+    for name, data in theirs.items():
+        if name != "sequences.csv":
+            assert mine[name] == data, (name, mine[name][:3000], data[:3000])
+    assert csv_rows(out / "sequences.csv") == csv_rows(ref / "sequences.csv")
+
+
 def csv_rows(path: Path, drop: str = TIMING_COLUMN) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return [{k: v for k, v in row.items() if k != drop} for row in csv.DictReader(f)]
@@ -162,13 +174,65 @@ def test_two_processes_under_torchrun_give_the_same_files(reference, dataset: Pa
            "sequence", str(dataset), "--recursive", "--out", str(out), *options(weights)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    ref = reference[0]
-    assert files_of(out).keys() == files_of(ref).keys()
-    for name, data in files_of(ref).items():
-        if name != "sequences.csv":
-            assert files_of(out)[name] == data, name
-    assert csv_rows(out / "sequences.csv") == csv_rows(ref / "sequences.csv")
+    assert_same_files(out, reference[0])
     assert "3 sequences: 3 done" in proc.stdout  # rank 0 merged, once
+
+
+def descendants(pid: int) -> list[int]:
+    """The processes below `pid` (from /proc)."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = [], [pid]
+    while frontier:
+        frontier = [p for p, parent in parents.items() if parent in frontier]
+        found += frontier
+    return found
+
+
+def rank_of(pid: int) -> str | None:
+    try:
+        env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    return next((v.split(b"=", 1)[1].decode() for v in env if v.startswith(b"RANK=")), None)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="finds the ranks' processes through /proc")
+def test_a_rank_killed_under_torchrun_and_the_rerun_completes(weights: Path, tmp_path: Path) -> None:
+    root = tmp_path / "data"
+    for seed, (name, n) in enumerate({"long": 40, "short": 6, "tiny": 6}.items()):
+        write_sequence(root / name, n, seed)
+    ref = tmp_path / "ref"
+    assert run_sequences([root], ref, recursive=True, weights=weights, method="network", min_baseline=0.15,
+                         precision="fp32", progress=False).merged
+    out = tmp_path / "out"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MVDEPTH_COST_PATH": "native"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "mvdepth_cli",
+           "sequence", str(root), "--recursive", "--out", str(out), *options(weights)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "long").is_dir() or not any((out / "long").glob("*.invdepth.exr")):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.005)
+        # "long" (40 frames) is rank 0's share, "short" and "tiny" rank 1's: rank 0 dies mid-sequence
+        victim = next(p for p in descendants(proc.pid) if rank_of(p) == "0")
+        os.kill(victim, signal.SIGKILL)
+        assert proc.wait(timeout=120) != 0  # torchrun stops the other rank and fails
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (out / "summary.json").exists() and not (out / "long" / "summary.json").exists()
+    rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert_same_files(out, ref)
+    assert json.loads((out / "long" / "timing.json").read_text())["n_resumed"] >= 1  # what was done stays done
 
 
 def test_a_stopped_rank_leaves_its_share_resumable_and_a_rerun_finishes(reference, dataset: Path, weights: Path,
@@ -199,6 +263,10 @@ def test_a_stopped_rank_leaves_its_share_resumable_and_a_rerun_finishes(referenc
     again = run_sequences(folders, out, log=lines.append, **settings)
     assert again.merged and (out / "beta" / "timing.json").read_bytes() == before
     assert sum("already finished" in line for line in lines) == 3
+    lines.clear()  # --no-resume: made again
+    assert run_sequences(folders[:1], out, log=lines.append, resume=False, **settings).merged
+    assert not any("already finished" in line for line in lines)
+    assert json.loads((out / "alpha" / "timing.json").read_text())["n_resumed"] == 0
 
 
 def test_folders_that_are_not_sequences_are_skipped_and_names_are_made_unique(dataset: Path, weights: Path,
