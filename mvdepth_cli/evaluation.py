@@ -1,4 +1,5 @@
-"""Evaluate predicted depth files against ground truth: matching, metrics, reports, error maps.
+"""Evaluate predicted depth files against ground truth: matching, alignment, metrics (the error
+maps in `error_maps`, the reports in `evaluation_report`).
 
 Folder matching, by a key made from each file name:
 - predictions: `S.invdepth.exr|npy` (inverse depth) or `S.depth.exr|npy|png` (depth); with an
@@ -13,9 +14,6 @@ Files of either side without a partner are listed in the result; other files are
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
-import json
 import math
 import sys
 import warnings
@@ -23,15 +21,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from . import depth_io
 from .errors import MvdepthError, MvdepthWarning, file_error
-from .metrics import (FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, SUMMARY_KEYS, depth_metrics, mean_metrics,
-                      valid_gt_mask)
+from .error_maps import error_map_figure
+from .evaluation_report import format_table, write_csv, write_json
+from .metrics import MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics, mean_metrics, valid_gt_mask
 from .sanity import check_gt_scale
+
+# the figure and the reports live beside it; imported from here as before
+__all__ = ["ASPECT_TOLERANCE", "EvalResult", "FrameResult", "GT_SUFFIXES", "Matching", "PRED_SUFFIXES", "RESIZE_MODES",
+           "align_pair", "error_map_figure", "evaluate_paths", "format_table", "match_files", "median_ratio",
+           "write_csv", "write_json"]
 
 PRED_SUFFIXES = {
     "auto": (".invdepth.exr", ".invdepth.npy", ".depth.exr", ".depth.npy", ".depth.png"),
@@ -43,7 +46,6 @@ _NOT_GT = (".color.", ".preview.", ".error.", ".invdepth.")
 _NOT_PRED = (".preview.", ".error.")
 ASPECT_TOLERANCE = 0.01
 RESIZE_MODES = ("pred-to-gt", "gt-to-pred")
-_MAX_LISTED = 20  # unpaired names printed per side; EvalResult holds all
 
 
 @dataclass
@@ -155,45 +157,6 @@ def median_ratio(pred_depth: np.ndarray, gt_depth: np.ndarray) -> float:
     return float(np.median(ratio)) if ratio.size else float("nan")
 
 
-def _inverse(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    inv = np.full(depth.shape, np.nan, dtype=np.float64)
-    inv[valid] = 1.0 / depth[valid]
-    return inv
-
-
-def _panel(values: np.ndarray, lo: float, hi: float, title: str, zoom: int) -> np.ndarray:
-    """One figure panel: title band, colour-mapped values (zoomed), colour bar with its range."""
-    image = depth_io.colorize(values, lo, hi)
-    image = np.repeat(np.repeat(image, zoom, axis=0), zoom, axis=1)
-    w = image.shape[1]
-    font, scale, white = cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255)
-    top = np.full((24, w, 3), 32, np.uint8)
-    cv2.putText(top, title, (4, 17), font, scale, white, 1, cv2.LINE_AA)
-    ramp = np.tile(np.linspace(lo, hi, w)[None, :], (12, 1))
-    labels = np.full((20, w, 3), 32, np.uint8)
-    cv2.putText(labels, f"{lo:.3g}", (2, 15), font, scale, white, 1, cv2.LINE_AA)
-    text = f"{hi:.3g}"
-    cv2.putText(labels, text, (w - 2 - cv2.getTextSize(text, font, scale, 1)[0][0], 15), font, scale,
-                white, 1, cv2.LINE_AA)
-    return np.vstack([top, image, np.full((4, w, 3), 32, np.uint8), depth_io.colorize(ramp, lo, hi), labels])
-
-
-def error_map_figure(pred_depth: np.ndarray, gt_depth: np.ndarray, gt_valid: np.ndarray) -> np.ndarray:
-    """uint8 RGB figure: predicted inverse depth | ground-truth inverse depth | |1/d - 1/g|, each with
-    a colour bar (1/m); the first two share one range; pixels without a value are black."""
-    pred_ok = np.isfinite(pred_depth) & (pred_depth > 0)
-    pred_inv, gt_inv = _inverse(pred_depth, pred_ok), _inverse(gt_depth, gt_valid)
-    error = np.abs(pred_inv - gt_inv)  # NaN unless both are valid
-    lo, hi = depth_io.robust_range(gt_inv if gt_valid.any() else pred_inv, percentiles=(0.0, 100.0))
-    _, err_hi = depth_io.robust_range(error, percentiles=(0.0, 99.0))
-    zoom = max(1, math.ceil(240 / pred_depth.shape[1]))
-    panels = [_panel(pred_inv, lo, hi, "prediction 1/d (1/m)", zoom),
-              _panel(gt_inv, lo, hi, "ground truth 1/g (1/m)", zoom),
-              _panel(error, 0.0, err_hi, "|1/d - 1/g| (1/m)", zoom)]
-    gap = np.full((panels[0].shape[0], 6, 3), 32, np.uint8)
-    return np.hstack([panels[0], gap, panels[1], gap, panels[2]])
-
-
 def evaluate_paths(pred: str | Path, gt: str | Path, *, gt_scale: float = 5000.0,
                    pred_kind: str = "auto", pred_scale: float = 5000.0,
                    min_depth: float = MIN_DEPTH_M, max_depth: float = MAX_DEPTH_M,
@@ -268,56 +231,3 @@ def _evaluate_pairs(matching: Matching, pred_kind: str, gt_scale: float, pred_sc
             depth_io.write_png_rgb(maps_dir / f"{key}.error.png", figure)
             written.append(maps_dir / f"{key}.error.png")
     return frames
-
-
-_LABELS = {"l1_rel": "L1-rel", "l1_inv": "L1-inv", "sc_inv": "sc-inv", "cp": "C.P.%",
-           "abs_rel": "abs-rel", "sq_rel": "sq-rel", "rmse": "RMSE", "rmse_log": "RMSE-log",
-           "delta1": "d<1.25", "delta2": "d<1.25^2", "delta3": "d<1.25^3", "density": "density"}
-_MEANINGS = {"l1_rel": "mean |d-g|/g", "l1_inv": "mean |1/d-1/g| (1/m)",
-             "sc_inv": "scale-invariant log error", "cp": "% of pixels with |d-g|/g < 10 %",
-             "abs_rel": "mean |d-g|/g", "sq_rel": "mean (d-g)^2/g (m)", "rmse": "m",
-             "rmse_log": "RMS of log d - log g", "delta1": "fraction with max(d/g, g/d) < 1.25",
-             "delta2": "fraction < 1.25^2", "delta3": "fraction < 1.25^3",
-             "density": "fraction of valid ground truth with a valid prediction"}
-
-
-def format_table(result: EvalResult, per_frame: bool = False) -> str:
-    """The report for people: unpaired files, optional per-frame rows, the mean of each metric."""
-    s = result.summary
-    lines = []
-    for side, paths in (("predictions", result.unmatched_pred), ("ground-truth files", result.unmatched_gt)):
-        if paths:
-            more = f", ... ({len(paths) - _MAX_LISTED} more)" if len(paths) > _MAX_LISTED else ""
-            names = ", ".join(p.name for p in paths[:_MAX_LISTED])
-            lines.append(f"unmatched {side} ({len(paths)}): {names}{more}")
-    if per_frame:
-        keys = list(_LABELS)
-        width = max([5, *(len(f.name) for f in result.frames)])
-        lines.append(f"{'frame':<{width}} " + " ".join(f"{_LABELS[k]:>9}" for k in keys) + "  n_pixels")
-        for f in result.frames:
-            lines.append(f"{f.name:<{width}} " + " ".join(f"{f.metrics[k]:>9.4f}" for k in keys)
-                         + f"  {f.metrics['n_pixels']}")
-    lines.append(f"mean over {s['n_frames']} frame(s), {s['n_pixels']} pixels:")
-    lines += [f"  {_LABELS[k]:<9} {s[k]:>10.4f}  {_MEANINGS[k]}" for k in _LABELS]
-    return "\n".join(lines)
-
-
-def _json_number(value: float) -> float | int | None:
-    return None if isinstance(value, float) and not math.isfinite(value) else value
-
-
-def write_json(path: str | Path, summary: dict[str, float]) -> None:
-    """The summary as a JSON object with `SUMMARY_KEYS` (NaN -> null), atomically."""
-    data = {k: _json_number(summary[k]) for k in SUMMARY_KEYS}
-    depth_io.write_text(path, json.dumps(data, indent=2) + "\n")
-
-
-def write_csv(path: str | Path, frames: Sequence[FrameResult]) -> None:
-    """One row per frame: frame, pred, gt, width, height and `FRAME_KEYS` (NaN empty), atomically."""
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["frame", "pred", "gt", "width", "height", *FRAME_KEYS])
-    for f in frames:
-        values = ["" if _json_number(f.metrics[k]) is None else f.metrics[k] for k in FRAME_KEYS]
-        writer.writerow([f.name, f.pred_path, f.gt_path, f.shape[1], f.shape[0], *values])
-    depth_io.write_text(path, buf.getvalue())
