@@ -205,14 +205,23 @@ def _finish(entries: list[Entry], out: Path, config: SequenceConfig, model: dict
     """Merge once every rank has finished: with a process group, rank 0 after all ranks' failures
     are gathered; without one, whichever finds every sequence finished (or a single process)."""
     result = MultiSequenceResult(out, launch, entries, mine, failed=dict(failed))
-    if launch.group:
-        import torch.distributed as dist
+    if not launch.group:
+        return _merge(result, config, model, say)
+    import torch.distributed as dist
 
-        gathered: list[dict[str, str] | None] = [None] * launch.world_size
-        dist.all_gather_object(gathered, failed)
-        result.failed = {k: v for part in gathered for k, v in (part or {}).items()}
-        if launch.rank != 0:
-            return result
+    gathered: list[dict[str, str] | None] = [None] * launch.world_size
+    dist.all_gather_object(gathered, failed)
+    result.failed = {k: v for part in gathered for k, v in (part or {}).items()}
+    if launch.rank == 0:
+        _merge(result, config, model, say)
+    dist.barrier()  # no rank ends (and makes torchrun stop the others) before the summary is written
+    return result
+
+
+def _merge(result: MultiSequenceResult, config: SequenceConfig, model: dict,
+           say: Callable[[str], None]) -> MultiSequenceResult:
+    """Write the merged summary unless, without a process group, other ranks are not finished."""
+    launch, entries, out = result.launch, result.entries, result.out_dir
     unfinished = [e.name for e in entries if e.reason is None and e.name not in result.failed
                   and not sequence_done(out / e.name, e, config.settings(), model)]
     if unfinished and not launch.group and launch.world_size > 1:

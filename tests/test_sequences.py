@@ -272,16 +272,20 @@ def test_a_stopped_rank_leaves_its_share_resumable_and_a_rerun_finishes(referenc
 def test_folders_that_are_not_sequences_are_skipped_and_names_are_made_unique(dataset: Path, weights: Path,
                                                                             tmp_path: Path) -> None:
     other = write_sequence(tmp_path / "elsewhere" / "alpha", 4, seed=7)  # the same name as dataset/alpha
+    broken = write_sequence(tmp_path / "broken", 4, seed=8)
+    (broken / "images" / "00002.png").write_bytes(b"not a png")
     out = tmp_path / "out"
-    result = invoke("sequence", dataset / "alpha", other, tmp_path / "missing", dataset / "notes", "--out", out,
+    result = invoke("sequence", dataset / "alpha", other, tmp_path / "missing", dataset / "notes", broken, "--out", out,
                     *options(weights))
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 1 and "1 sequences not finished: broken (" in result.output  # after the others
     rows = csv_rows(out / "sequences.csv")
     assert [(r["name"], r["status"]) for r in rows] == [("alpha", "done"), ("alpha-2", "done"),
-                                                        ("missing", "skipped"), ("notes", "skipped")]
+                                                        ("missing", "skipped"), ("notes", "skipped"),
+                                                        ("broken", "failed")]
     assert rows[1]["folder"] == str(other) and int(rows[1]["frames"]) == 4
-    assert "folder not found" in rows[2]["note"]
-    assert {p.name for p in out.iterdir() if p.is_dir()} == {"alpha", "alpha-2"}
+    assert "folder not found" in rows[2]["note"] and "00002.png" in rows[4]["note"]
+    assert {p.name for p in out.iterdir() if p.is_dir()} == {"alpha", "alpha-2"}  # refused before any write
+    assert json.loads((out / "summary.json").read_text())["counts"]["failed"] == 1
     assert unique_names([Path("a/x"), Path("b/x"), Path("x-2"), Path("c/x")]) == ["x", "x-3", "x-2", "x-4"]
 
 

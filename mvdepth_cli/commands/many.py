@@ -28,8 +28,12 @@ def run_many(folders: tuple[Path, ...], recursive: bool, say: Callable[[str], No
     (after the summary is written, which lists it)."""
     result = run_sequences(folders, out_dir, recursive=recursive, log=say, **settings)
     if not result.merged:
-        by = "rank 0 writes the summary" if result.launch.group else "the last rank to finish writes the summary"
+        by = "rank 0 wrote the summary" if result.launch.group else "the last rank to finish writes the summary"
         click.echo(f"rank {result.launch.rank}: finished its {len(result.mine)} sequences; {by}")
+        if mine_failed := [name for name in result.mine if name in result.failed]:
+            raise MvdepthError(f"rank {result.launch.rank}: {len(mine_failed)} sequences not finished: "
+                               f"{', '.join(mine_failed[:3])}{', ...' if len(mine_failed) > 3 else ''}; "
+                               "rerun the same command to finish them")
         return
     counts, summary = result.summary["counts"], result.summary
     click.echo(f"{counts['sequences']} sequences: {counts['done']} done, {counts['failed']} not finished, "
