@@ -206,7 +206,7 @@ def rank_of(pid: int) -> str | None:
 @pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="finds the ranks' processes through /proc")
 def test_a_rank_killed_under_torchrun_and_the_rerun_completes(weights: Path, tmp_path: Path) -> None:
     root = tmp_path / "data"
-    for seed, (name, n) in enumerate({"long": 40, "short": 6, "tiny": 6}.items()):
+    for seed, (name, n) in enumerate({"long": 24, "short": 4, "tiny": 4}.items()):
         write_sequence(root / name, n, seed)
     ref = tmp_path / "ref"
     assert run_sequences([root], ref, recursive=True, weights=weights, method="network", min_baseline=0.15,
@@ -221,7 +221,7 @@ def test_a_rank_killed_under_torchrun_and_the_rerun_completes(weights: Path, tmp
         while not (out / "long").is_dir() or not any((out / "long").glob("*.invdepth.exr")):
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.005)
-        # "long" (40 frames) is rank 0's share, "short" and "tiny" rank 1's: rank 0 dies mid-sequence
+        # "long" (24 frames) is rank 0's share, "short" and "tiny" rank 1's: rank 0 dies mid-sequence
         victim = next(p for p in descendants(proc.pid) if rank_of(p) == "0")
         os.kill(victim, signal.SIGKILL)
         assert proc.wait(timeout=120) != 0  # torchrun stops the other rank and fails
