@@ -132,14 +132,31 @@ def room_scene(rng: np.random.Generator, bank: TextureBank) -> Scene:
         same = face < 4 and rng.random() < 0.5
         scene.add(KIND_ROOM, np.eye(3), L / 2, L / 2, wall_mat if same else material(rng, bank, weights, (0.5, 6)))
     scene.n_env = 6
+    _add_cabinets(scene, rng, bank, L)
+    for _ in range(int(rng.integers(0, 3))):
+        _add_table(scene, rng, bank, _floor_xy(rng, L, 0.8), rng.uniform(0, np.pi))
+    _add_round_things(scene, rng, bank, L)
+    _add_boards(scene, rng, bank, L)
+    for _ in range(3):
+        scene.targets.append(rng.uniform([0, 0, 0.3], L - [0, 0, 0.3]))
+    scene.lamp_3 = np.array([rng.uniform(0.5, L[0] - 0.5), rng.uniform(0.5, L[1] - 0.5), L[2] - 0.2])
+    scene.lamp_power = float(rng.uniform(0.0, 3.0))
+    _light(scene, rng)
+    scene.finish()
+    return scene
 
-    def floor_xy(margin: float) -> np.ndarray:
-        return rng.uniform([margin, margin], L[:2] - margin)
 
-    for _ in range(int(rng.integers(3, 11))):  # cabinets, shelves, crates, against walls or free
+def _floor_xy(rng: np.random.Generator, L: np.ndarray, margin: float) -> np.ndarray:
+    """A random (x, y) on the floor of a room of size L (m), `margin` m from its walls."""
+    return rng.uniform([margin, margin], L[:2] - margin)
+
+
+def _add_cabinets(scene: Scene, rng: np.random.Generator, bank: TextureBank, L: np.ndarray) -> None:
+    """3-10 cabinets, shelves, crates: against walls or free, some raised off the floor."""
+    for _ in range(int(rng.integers(3, 11))):
         hx, hy, hz = rng.uniform(0.15, 1.0), rng.uniform(0.15, 0.6), rng.uniform(0.15, 1.1)
         yaw = float(rng.choice([0, np.pi / 2])) if rng.random() < 0.7 else rng.uniform(0, np.pi)
-        xy = floor_xy(0.2)
+        xy = _floor_xy(rng, L, 0.2)
         if rng.random() < 0.5:  # push against a wall
             axis = int(rng.integers(0, 2))
             xy[axis] = hy + 0.01 if rng.random() < 0.5 else L[axis] - hy - 0.01
@@ -147,25 +164,31 @@ def room_scene(rng: np.random.Generator, bank: TextureBank) -> Scene:
         z0 = 0.0 if rng.random() < 0.85 else rng.uniform(0.5, 1.5)
         scene.add(KIND_BOX, rot_z(yaw), [xy[0], xy[1], z0 + hz], [hx, hy, hz], material(rng, bank, OBJ_MAT, (0.2, 3)))
         scene.targets.append(np.array([xy[0], xy[1], z0 + hz]))
-    for _ in range(int(rng.integers(0, 3))):
-        _add_table(scene, rng, bank, floor_xy(0.8), rng.uniform(0, np.pi))
+
+
+def _add_round_things(scene: Scene, rng: np.random.Generator, bank: TextureBank, L: np.ndarray) -> None:
+    """Poles floor to ceiling (0-2), bins, columns, drums (0-3, sometimes tilted), balls (0-3)."""
     for _ in range(int(rng.integers(0, 3))):  # poles floor to ceiling
         r = rng.uniform(0.015, 0.08)
-        xy = floor_xy(0.3)
+        xy = _floor_xy(rng, L, 0.3)
         scene.add(KIND_CYL, np.eye(3), [xy[0], xy[1], L[2] / 2], [r, r, L[2] / 2], material(rng, bank, OBJ_MAT, (0.2, 2)))
     for _ in range(int(rng.integers(0, 4))):  # bins, columns, drums (sometimes tilted)
         r, hz = rng.uniform(0.08, 0.45), rng.uniform(0.1, 0.7)
-        xy = floor_xy(0.5)
+        xy = _floor_xy(rng, L, 0.5)
         R = np.eye(3) if rng.random() < 0.8 else random_rotation(rng)
         scene.add(KIND_CYL, R, [xy[0], xy[1], hz], [r, r, hz], material(rng, bank, OBJ_MAT, (0.2, 2)))
         scene.targets.append(np.array([xy[0], xy[1], hz]))
     for _ in range(int(rng.integers(0, 4))):  # balls, on the floor or floating
         r = rng.uniform(0.05, 0.5)
-        xy = floor_xy(0.5)
+        xy = _floor_xy(rng, L, 0.5)
         z = r if rng.random() < 0.6 else rng.uniform(r, L[2] - r)
         scene.add(KIND_SPHERE, np.eye(3), [xy[0], xy[1], z], [r, r, r], material(rng, bank, OBJ_MAT, (0.2, 2)))
+
+
+def _add_boards(scene: Scene, rng: np.random.Generator, bank: TextureBank, L: np.ndarray) -> None:
+    """Slanted boards and panels (0-3), then pictures, posters, whiteboards on the walls (0-3)."""
     for _ in range(int(rng.integers(0, 4))):  # slanted boards and panels
-        xy = floor_xy(0.6)
+        xy = _floor_xy(rng, L, 0.6)
         half = [rng.uniform(0.2, 1.2), rng.uniform(0.2, 1.0), rng.uniform(0.005, 0.03)]
         c = [xy[0], xy[1], rng.uniform(0.3, L[2] - 0.3)]
         scene.add(KIND_BOX, random_rotation(rng), c, half, material(rng, bank, OBJ_MAT, (0.2, 3)))
@@ -179,13 +202,6 @@ def room_scene(rng: np.random.Generator, bank: TextureBank) -> Scene:
         R = rot_z(np.pi / 2) if axis == 0 else np.eye(3)
         pic = {"photo": 3, "text": 2, "noise": 1, "checkers": 0.5}
         scene.add(KIND_BOX, R, c, [hw, thick, hh], material(rng, bank, pic, (0.5, 2)))
-    for _ in range(3):
-        scene.targets.append(rng.uniform([0, 0, 0.3], L - [0, 0, 0.3]))
-    scene.lamp_3 = np.array([rng.uniform(0.5, L[0] - 0.5), rng.uniform(0.5, L[1] - 0.5), L[2] - 0.2])
-    scene.lamp_power = float(rng.uniform(0.0, 3.0))
-    _light(scene, rng)
-    scene.finish()
-    return scene
 
 
 def open_scene(rng: np.random.Generator, bank: TextureBank) -> Scene:
