@@ -34,7 +34,6 @@ from .sequence_plan import SUMMARY_JSON, SequenceConfig
 from .sequence_report import model_info
 from .sequences_find import find_sequences, shares, unique_names
 from .sequences_report import SEQUENCES_CSV, Entry, merge_summary, sequence_done
-from .training.loop import _device, _dist_info
 
 __all__ = ["SEQUENCES_CSV", "SUMMARY_JSON", "Entry", "Launch", "MultiSequenceResult", "find_sequences",
            "launch_info", "run_sequences", "shares", "unique_names"]
@@ -87,9 +86,10 @@ def launch_info(rank: int | None = None, world_size: int | None = None) -> Launc
     env = os.environ
     if rank is not None or world_size is not None:
         launch = Launch(rank or 0, world_size or 1, int(env.get("LOCAL_RANK", "0")), False, "given")
-    elif "WORLD_SIZE" in env and "RANK" in env:
-        r, world, local = _dist_info()
-        launch = Launch(r, world, local, world > 1 and "MASTER_ADDR" in env, "RANK/WORLD_SIZE")
+    elif "WORLD_SIZE" in env and "RANK" in env:  # torchrun's variables, as `mvdepth train` reads them
+        world = int(env["WORLD_SIZE"])
+        launch = Launch(int(env["RANK"]), world, int(env.get("LOCAL_RANK", "0")), world > 1 and "MASTER_ADDR" in env,
+                        "RANK/WORLD_SIZE")
     elif "SLURM_ARRAY_TASK_ID" in env and "SLURM_ARRAY_TASK_COUNT" in env:
         first, step = int(env.get("SLURM_ARRAY_TASK_MIN", "0")), int(env.get("SLURM_ARRAY_TASK_STEP", "1") or 1)
         launch = Launch((int(env["SLURM_ARRAY_TASK_ID"]) - first) // step, int(env["SLURM_ARRAY_TASK_COUNT"]),
@@ -107,7 +107,13 @@ def launch_info(rank: int | None = None, world_size: int | None = None) -> Launc
 def _predictor(config: SequenceConfig, launch: Launch) -> tuple[Predictor, SequenceConfig, dict]:
     """One predictor for this rank's sequences (GPU LOCAL_RANK for a GPU device); the config with
     the weights named so that the files record the model as a run of its own would; its model info."""
-    device = str(_device(config.device, launch.local_rank)) if config.device in ("auto", "cuda") else config.device
+    import torch
+
+    device = config.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda":
+        device = f"cuda:{launch.local_rank}"  # no CUDA: the predictor's one-line error
     predictor = Predictor(weights=config.weights, device=device, precision=config.precision, method=config.method)
     if config.weights is None and predictor.method in NETWORK_METHODS:
         config = replace(config, weights=DEFAULT_WEIGHTS)
