@@ -29,13 +29,20 @@ def _candidates(folders: Iterable[Path], recursive: bool, layout: str, out: Path
             return str(e).removeprefix(f"{d}: ")
         return None
 
+    seen: set[Path] = {out}  # folders searched (a link back up is not followed again), and the output
+
     def walk(d: Path) -> list[tuple[Path, str | None]]:
         if (why := is_sequence(d)) is None:
             return [(d, None)]
-        subs = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".") and p.resolve() != out)
+        try:
+            subs = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")
+                          and p.resolve() not in seen)
+        except OSError as e:
+            return [(d, f"{why}; cannot list it: {e.strerror or e}")]
+        seen.update(p.resolve() for p in subs)
         found = [walk(p) for p in subs]
         if not any(why_sub is None for items in found for _, why_sub in items):
-            return [(d, "no sequence in it or below it" if subs else why)]
+            return [(d, f"{why}; no sequence below it either" if subs else why)]
         return [item for items in found for item in items]
 
     out_list: list[tuple[Path, str | None]] = []
@@ -44,6 +51,7 @@ def _candidates(folders: Iterable[Path], recursive: bool, layout: str, out: Path
         if not folder.is_dir():
             out_list.append((folder, "not a folder" if folder.exists() else "folder not found"))
         elif recursive:
+            seen.add(folder.resolve())
             out_list += walk(folder)
         else:
             out_list.append((folder, is_sequence(folder)))

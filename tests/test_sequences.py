@@ -21,7 +21,8 @@ from click.testing import CliRunner
 
 from mvdepth_cli.cli import cli
 from mvdepth_cli.geometry import make_K, plane_homographies, pose_from_tq, relative_pose
-from mvdepth_cli.sequences import launch_info, run_sequences, shares, unique_names
+from mvdepth_cli.sequence_plan import SequenceConfig
+from mvdepth_cli.sequences import find_sequences, launch_info, run_sequences, shares, unique_names
 
 from conftest import textured_image
 
@@ -287,6 +288,23 @@ def test_folders_that_are_not_sequences_are_skipped_and_names_are_made_unique(da
     assert {p.name for p in out.iterdir() if p.is_dir()} == {"alpha", "alpha-2"}  # refused before any write
     assert json.loads((out / "summary.json").read_text())["counts"]["failed"] == 1
     assert unique_names([Path("a/x"), Path("b/x"), Path("x-2"), Path("c/x")]) == ["x", "x-3", "x-2", "x-4"]
+
+
+def test_recursive_search_finds_sequences_at_any_depth(tmp_path: Path) -> None:
+    root = tmp_path / "root"
+    for k, rel in enumerate(("chess/seq-01", "office/seq-01", "office/seq-02", ".hidden/seq-09")):
+        write_sequence(root / rel, 2, seed=k)
+    (root / "office" / "calib").mkdir()
+    (root / "empty" / "deeper").mkdir(parents=True)
+    (root / "office" / "up").symlink_to(root, target_is_directory=True)  # a link back up: not followed again
+    out = root / "out"
+    write_sequence(out / "old", 2, seed=9)  # the output folder (here inside the root) is not searched
+    entries = find_sequences([root], SequenceConfig(), recursive=True, out=out)
+    found = [(e.name, Path(e.folder).relative_to(root).as_posix(), e.frames) for e in entries if e.reason is None]
+    assert found == [("seq-01", "chess/seq-01", 2), ("seq-01-2", "office/seq-01", 2), ("seq-02", "office/seq-02", 2)]
+    skipped = {Path(e.folder).relative_to(root).as_posix(): e.reason for e in entries if e.reason is not None}
+    assert list(skipped) == ["empty", "office/calib"]  # "empty" once, not "empty/deeper"
+    assert skipped["empty"].startswith("unknown layout") and skipped["empty"].endswith("no sequence below it either")
 
 
 def test_shares_balance_frames_deterministically() -> None:
