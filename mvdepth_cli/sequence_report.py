@@ -67,12 +67,7 @@ def model_info(predictor: Predictor, weights: str | Path | None, own_predictor: 
                     weights_sha256=digest, source=s.source, width=s.width, cost_rank=s.cost_rank,
                     precision=predictor.precision,
                     precision_reason=predictor.precision_reason)
-        if predictor.method == "hybrid":
-            info.update(predictor.hybrid_info())
-    elif predictor.method == "sgm":
-        info.update(sgm_p1=predictor.sgm_p1, sgm_p2=predictor.sgm_p2)
-    else:
-        info.update(box=predictor.box)
+    info.update(predictor.method_info())  # the method's own settings (`methods.DepthMethod.info`)
     info.update(n_planes=s.n_planes, plane_depth_range_m=[s.min_depth, s.max_depth],
                 net_size_px=[predictor.net_width, predictor.net_height])
     return info
