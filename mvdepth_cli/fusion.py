@@ -7,7 +7,8 @@ frames' `S.invdepth.exr` (and `S.confidence.png` with `min_confidence`) fused by
 Lengths (voxel, truncation, maximum depth) are given in metres and converted to the folder's units
 (cameras.json's `depth_unit_m`); the mesh is in the folder's units, in the cameras' world frame.
 Colours come from the frames' images (the folder has none of its own): a folder of images named by
-stem (`S.png`, `S.jpg`), or a function of the stem; without either the mesh is grey.
+stem (`S.png`, `S.jpg`), the input `datasets.Sequence`, or a function of the stem; without any the
+mesh is grey.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import cv2
 import numpy as np
 
 from .cameras_io import CAMERAS_JSON, CameraRecord, load_cameras
+from .datasets import Sequence
 from .depth_io import inverse_to_depth, read_exr, read_rgb
 from .depth_io.mesh import write_mesh_ply as _write_mesh_ply
 from .errors import MvdepthError, file_error
@@ -26,7 +28,7 @@ from .tsdf import DepthFrame, Mesh, fuse
 
 INVDEPTH_SUFFIX, CONFIDENCE_SUFFIX = OUTPUT_SUFFIXES[0], ".confidence.png"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
-ImageSource = str | Path | Callable[[str], np.ndarray | None] | None
+ImageSource = str | Path | Sequence | Callable[[str], np.ndarray | None] | None
 
 __all__ = ["Mesh", "fuse_folder", "read_confidence", "write_mesh_ply"]
 
@@ -49,6 +51,9 @@ def read_confidence(path: Path) -> np.ndarray:
 def _image_source(images: ImageSource) -> Callable[[str], np.ndarray | None]:
     if images is None:
         return lambda _stem: None
+    if isinstance(images, Sequence):  # a sequence's frames by name (undistorted as the run read them)
+        index = {f.name: i for i, f in enumerate(images.frames)}
+        return lambda stem: images.load_image(index[stem]) if stem in index else None
     if callable(images):
         return images
     folder = Path(images)

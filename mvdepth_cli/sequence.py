@@ -48,7 +48,7 @@ from .sequence_plan import (FRAMES_CSV, RUN_STATE, SUMMARY_JSON, TIMING_JSON, WO
 from .sequence_record import FrameRecorder, position
 from .sequence_report import build_summary, build_timing, dump_json, mean_of_rows, model_info
 from .sequence_resume import claim_folder, frame_complete, inputs_digest, remove_stale_temps
-from .sequence_stream import OrderedExecutor, plan_workers
+from .sequence_stream import FrameSink, OrderedExecutor, plan_workers
 from .sequence_threads import QUEUE_SIZE, Prefetcher
 
 __all__ = ["FRAMES_CSV", "QUEUE_SIZE", "RUN_STATE", "SUMMARY_JSON", "TIMING_JSON", "WORLD_PLY", "Job", "Prefetcher",
@@ -77,7 +77,9 @@ class SequenceResult:
 
 def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig | None = None, *,
                  predictor: Predictor | None = None, log: Callable[[str], None] | None = None,
-                 on_frame: Callable[[], object] | None = None, **settings: object) -> SequenceResult:
+                 on_frame: Callable[[], object] | None = None,
+                 wrap_sink: Callable[[FrameSink, Sequence], FrameSink] | None = None,
+                 **settings: object) -> SequenceResult:
     """Depth maps of a posed sequence folder into `out_dir` (see the module docstring).
 
     config: the run's settings (`SequenceConfig`); `settings`, its fields as keywords
@@ -87,7 +89,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig
     before it (those at its own position left out). `predictor`: reuse a loaded one (then the
     config's weights / method / device / precision are ignored). `log`: gets the reader's notes.
     `on_frame`: called once per processed frame (predicted or resumed), e.g. for a caller's progress
-    bar. The files do not depend on `workers`.
+    bar. `wrap_sink(recorder, seq)`: a `FrameSink` around the run's recorder, made when the frames
+    start (`live_view.ViewSink`: the rerun view). The files do not depend on `workers`.
     """
     t_start = time.perf_counter()
     config = replace(config or SequenceConfig(), **settings)
@@ -106,7 +109,7 @@ def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig
             say(f"removed {n_stale} temporary files left by an interrupted run in {out}")
         t_setup = time.perf_counter()
         plan = _claim(out, seq, plan, config, model, say)
-        recorder, complete, write_s = _execute(out, seq, plan, config, predictor, on_frame)
+        recorder, complete, write_s = _execute(out, seq, plan, config, predictor, on_frame, wrap_sink)
         skipped = _reader_skipped(seq) + [(seq.frames[s.index].name, s.reason) for s in plan.skips]
         if not complete:
             return SequenceResult(out, seq.format, recorder.n_predicted, recorder.n_resumed, skipped, None,
@@ -175,7 +178,8 @@ def _claim(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig,
 
 
 def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig, predictor: Predictor,
-             on_frame: Callable[[], object] | None = None) -> tuple[FrameRecorder, bool, float]:
+             on_frame: Callable[[], object] | None = None,
+             wrap_sink: Callable[[FrameSink, Sequence], FrameSink] | None = None) -> tuple[FrameRecorder, bool, float]:
     """Every step of the plan through the executor into a recorder -> (recorder, complete, write s)."""
     workers, threads = plan_workers(predictor.device, config.workers)
 
@@ -193,7 +197,7 @@ def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfi
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=ConversionWarning)
             warnings.simplefilter("ignore", NoBaselineWarning)  # the plan names frames without a baseline
-            complete = executor.run(recorder)
+            complete = executor.run(recorder if wrap_sink is None else wrap_sink(recorder, seq))
     return recorder, complete, executor.write_s
 
 

@@ -95,7 +95,7 @@ def test_unseen_space_makes_no_surface_and_max_depth_is_obeyed():
     far = np.min(np.linalg.norm(mesh.vertices[:, None] - cams[None], axis=-1), 1)
     assert len(mesh.faces) > 0 and far.max() < 1.25 * 1.5 + 4 * 0.08
     assert len(mesh.faces) < 0.8 * len(fuse(lambda: iter(frames), 0.08, max_depth=5.0).faces)
-    volume = TSDFVolume(LO - 0.5, (10, 10, 10), 0.1, 0.3)
+    volume = TSDFVolume(0.1, 0.3)
     assert len(volume.mesh().faces) == 0  # nothing integrated: no surface
 
 
@@ -191,6 +191,6 @@ def test_malformed_folders_give_one_line_and_write_nothing(tmp_path, damage, nee
 def test_a_scene_too_large_for_the_grid_is_refused(tmp_path):
     out, _ = _room_folder(tmp_path)
     result = CliRunner().invoke(cli, ["fuse", str(out), "--voxel", "0.0005", "--mesh", str(tmp_path / "m.ply")])
-    assert_one_line_error(result, "voxels, more than")
+    assert_one_line_error(result, "voxels of 0.0005, more than")  # the bounding box: before integrating
     doc = json.loads((out / "cameras.json").read_text())
     assert doc["units"] == "m"
