@@ -89,6 +89,18 @@ def median_oracle(views: list[View]) -> ProtocolResult:
     return ProtocolResult(mean_metrics(rows), rows, 0.0)
 
 
+def print_table(results: dict) -> None:
+    """The figures of every data set and method, one row each, and the machine."""
+    header = f"{'data':24s} {'method':13s} " + " ".join(f"{k:>12s}" for k in KEYS) + f" {'frames':>6s}"
+    print(header)
+    print("-" * len(header))
+    for name, rows in results["sequences"].items():
+        for method, r in rows.items():
+            print(f"{name:24s} {method:13s} " + " ".join(f"{r[k]:12.3f}" for k in KEYS) + f" {r['n_frames']:6d}")
+    print("(cp, cp_off_edges in %, delta1 as a fraction; gt-median is an oracle using the ground truth's median depth)")
+    print(f"machine: {results['machine']}")
+
+
 def main() -> int:
     here = Path(__file__).resolve().parent
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -139,14 +151,7 @@ def main() -> int:
                                                   "wall_s": time.perf_counter() - t0}
             print(f"{name:24s} {method:13s} " + " ".join(f"{k}={res.summary[k]:.3f}" for k in KEYS[:5]),
                   file=sys.stderr, flush=True)
-    header = f"{'data':24s} {'method':13s} " + " ".join(f"{k:>12s}" for k in KEYS) + f" {'frames':>6s}"
-    print(header)
-    print("-" * len(header))
-    for name, rows in results["sequences"].items():
-        for method, r in rows.items():
-            print(f"{name:24s} {method:13s} " + " ".join(f"{r[k]:12.3f}" for k in KEYS) + f" {r['n_frames']:6d}")
-    print("(cp, cp_off_edges in %, delta1 as a fraction; gt-median is an oracle using the ground truth's median depth)")
-    print(f"machine: {results['machine']}")
+    print_table(results)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2, default=lambda x: None if x != x else float(x)) + "\n")
     print(f"wrote {args.json}")
