@@ -1,4 +1,5 @@
-"""The per-frame outputs of `predict` and `sequence`: `S.invdepth.exr`, `S.depth.png`, `S.preview.png`."""
+"""The per-frame outputs of `predict` and `sequence`: `S.invdepth.exr`, `S.depth.png`, `S.preview.png`,
+`S.confidence.png`."""
 from __future__ import annotations
 
 import contextlib
@@ -8,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .confidence import confidence_codes, masked_inverse_depth, write_confidence_png
 from .depth_io import inverse_to_depth, write_depth_png, write_exr, write_preview_png
 from .errors import file_error
 
-OUTPUT_SUFFIXES = (".invdepth.exr", ".depth.png", ".preview.png")
+OUTPUT_SUFFIXES = (".invdepth.exr", ".depth.png", ".preview.png", ".confidence.png")  # the EXR first: written last
 
 
 @dataclass
@@ -20,10 +22,13 @@ class FrameOutputs:
     depth_png: Path
     preview_png: Path
     n_clipped: int  # depths that did not fit the uint16 PNG, written as 0
+    confidence_png: Path | None = None  # None when no confidence was given
+    confidence_codes: np.ndarray | None = None  # (H, W) uint8 as written (confidence x 255)
 
     @property
     def paths(self) -> list[Path]:
-        return [self.invdepth_exr, self.depth_png, self.preview_png]
+        return [self.invdepth_exr, self.depth_png, self.preview_png] + \
+            ([self.confidence_png] if self.confidence_png is not None else [])
 
 
 LOCK_NAME = ".mvdepth.lock"
@@ -67,7 +72,7 @@ def png_range_note(depth_scale: float) -> str:
 
 
 def output_paths(out_dir: Path, stem: str) -> list[Path]:
-    """The three files a frame named `stem` produces in `out_dir`."""
+    """The files a frame named `stem` produces in `out_dir` (EXR, depth PNG, preview, confidence)."""
     return [Path(out_dir) / f"{stem}{s}" for s in OUTPUT_SUFFIXES]
 
 
@@ -83,24 +88,34 @@ def ensure_out_dir(out_dir: Path) -> Path:
     return out_dir
 
 
-def write_frame_outputs(out_dir: Path, stem: str, inv_depth_hw: np.ndarray, depth_scale: float = 5000.0) -> FrameOutputs:
-    """Write inverse depth (EXR, 1/m), depth (uint16 PNG, metres x depth_scale) and a preview, each atomically.
+def write_frame_outputs(out_dir: Path, stem: str, inv_depth_hw: np.ndarray, depth_scale: float = 5000.0,
+                        confidence_hw: np.ndarray | None = None, min_confidence: float = 0.0) -> FrameOutputs:
+    """Write inverse depth (EXR, 1/m, as estimated), depth (uint16 PNG, metres x depth_scale), a
+    preview and, given `confidence_hw` ((H, W) in [0, 1]), S.confidence.png, each atomically.
+    min_confidence: depths whose confidence (as written: code / 255) is below it are 0 (invalid) in
+    the depth PNG; the EXR and the preview keep them.
 
     The EXR goes last so that its presence marks a complete frame (what `sequence` resumes by). When a
     write fails (a full disk), the files this call already wrote are removed: a frame has all its
     files or none.
     """
-    exr, png, preview = output_paths(out_dir, stem)
+    exr, png, preview, conf_png = output_paths(out_dir, stem)
     written: list[Path] = []
+    codes = None
     try:
-        n_clipped = write_depth_png(png, inverse_to_depth(inv_depth_hw), depth_scale)
+        codes = None if confidence_hw is None else confidence_codes(confidence_hw)
+        depth_inv = masked_inverse_depth(inv_depth_hw, codes, min_confidence)
+        n_clipped = write_depth_png(png, inverse_to_depth(depth_inv), depth_scale)
         written.append(png)
         write_preview_png(preview, inv_depth_hw)
         written.append(preview)
+        if codes is not None:
+            write_confidence_png(conf_png, codes)
+            written.append(conf_png)
         write_exr(exr, np.asarray(inv_depth_hw, np.float32))
     except BaseException:
         for path in written:
             with contextlib.suppress(OSError):
                 path.unlink()
         raise
-    return FrameOutputs(exr, png, preview, n_clipped)
+    return FrameOutputs(exr, png, preview, n_clipped, conf_png if codes is not None else None, codes)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .cameras_io import CameraRecord, add_folder_camera
+from .confidence import check_min_confidence
 from .depth_io import read_rgb
 from .errors import DepthPngRangeWarning, MvdepthError, MvdepthWarning, NoBaselineWarning, file_error
 from .outputs import FrameOutputs, ensure_out_dir, output_paths, png_range_note, write_frame_outputs
@@ -28,6 +29,7 @@ class PredictResult:
     inv_depth: np.ndarray  # (H, W) float32, 1/m
     outputs: FrameOutputs
     timings: dict[str, float]
+    confidence: np.ndarray | None = None  # (H, W) float32 in [0, 1]
 
 
 def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequence[str],
@@ -68,10 +70,12 @@ def load_inputs(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequen
 def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequence[str], out_dir: Path = Path("."),
                   weights: Path | None = None, device: str = "cpu", precision: str = "fp32", method: str = DEFAULT_METHOD,
                   depth_scale: float = 5000.0, predictor: Predictor | None = None, pose_convention: str = "opencv",
-                  pose_direction: str = "c2w") -> PredictResult:
-    """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png in out_dir,
-    and adds the reference's camera to out_dir's cameras.json and trajectory.txt (`cameras_io`).
-    pose_convention / pose_direction: how the pose file holds its poses (`geometry.to_opencv_c2w`)."""
+                  pose_direction: str = "c2w", min_confidence: float = 0.0) -> PredictResult:
+    """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png,
+    S.confidence.png in out_dir, and adds the reference's camera to out_dir's cameras.json and
+    trajectory.txt (`cameras_io`). pose_convention / pose_direction: how the pose file holds its poses
+    (`geometry.to_opencv_c2w`). min_confidence: depths of lower confidence are 0 (invalid) in the depth
+    PNG (the EXR keeps them)."""
     if not meas:
         raise MvdepthError("give at least one measurement image after the reference image")
     if pose_convention not in POSE_CONVENTIONS or pose_direction not in POSE_DIRECTIONS:
@@ -79,6 +83,7 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
                            f"{', '.join(POSE_DIRECTIONS)}")
     if not (math.isfinite(depth_scale) and depth_scale > 0):
         raise MvdepthError(f"--depth-scale {depth_scale} must be a positive finite number of PNG units per metre")
+    check_min_confidence(min_confidence)
     paths, images, Ks, world_T_cams, raw_poses = load_inputs(ref, meas, poses, intrinsics, pose_convention,
                                                              pose_direction)
     predictor = predictor or Predictor(weights=weights, device=device, precision=precision, method=method)
@@ -95,16 +100,18 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
     with warnings.catch_warnings():
         # the Predictor's own no-baseline warning repeats the pose-file check above
         warnings.simplefilter("ignore", NoBaselineWarning)
-        inv = predictor.predict(images[0], images[1:], Ks if len(set(map(id, Ks))) > 1 else Ks[0],
-                                world_T_cams[0], world_T_cams[1:])
+        inv, conf, timings = predictor.predict_with_confidence(images[0], images[1:],
+                                                               Ks if len(set(map(id, Ks))) > 1 else Ks[0],
+                                                               world_T_cams[0], world_T_cams[1:])
     if message := check_depth_range(inv, s.min_depth, s.max_depth, paths[0]):
         warnings.warn(message, MvdepthWarning, stacklevel=2)
     out_dir = ensure_out_dir(out_dir)
-    outputs = write_frame_outputs(out_dir, paths[0].stem, inv, depth_scale)
     stem = paths[0].stem
+    outputs = write_frame_outputs(out_dir, stem, inv, depth_scale, conf, min_confidence)
     add_folder_camera(out_dir, CameraRecord(stem, inv.shape[1], inv.shape[0], Ks[0], world_T_cams[0]),
-                      lambda s: all(p.is_file() for p in output_paths(out_dir, s)))
+                      lambda s: output_paths(out_dir, s)[0].is_file())  # its EXR: written last
     if outputs.n_clipped:
         warnings.warn(f"{outputs.depth_png}: {outputs.n_clipped} pixels have depths {png_range_note(depth_scale)} "
                       "and were written as 0 (invalid); the EXR keeps them", DepthPngRangeWarning, stacklevel=2)
-    return PredictResult(inv, outputs, dict(predictor.last_timings))
+    predictor.last_timings = timings
+    return PredictResult(inv, outputs, timings, conf)

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .checkpoint import ModelSettings, load_model
+from .confidence import confidence_map
 from .cost_volume import cost_volume_fast, cost_volume_torch
 from .errors import MvdepthError, NoBaselineWarning
 from .geometry import baseline_m, inverse_depth_planes, is_rotation
@@ -208,13 +209,32 @@ class Predictor:
         """`predict` -> (inverse depth, its timings in ms), touching no state of the predictor: several
         threads may call it at once (what `run_sequence`'s frame-parallel workers do). threads: this
         call's cost-volume / SGM threads (None = the predictor's)."""
+        inv, _, timings = self._at_reference(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads, False)
+        return inv, timings
+
+    def predict_with_confidence(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray],
+                                K: np.ndarray | Sequence[np.ndarray], ref_c2w: np.ndarray,
+                                meas_c2ws: Sequence[np.ndarray], threads: int | None = None,
+                                ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """`predict_timed` with each pixel's confidence -> (inverse depth (H, W) float32 1/m, the
+        same inverse depth as `predict`; confidence (H, W) float32 in [0, 1] (`confidence.confidence_map`:
+        how clearly the cost volume supports the estimate, 0 where it says nothing); timings in ms,
+        with confidence_ms), both at the reference image's resolution. Thread-safe as `predict_timed`."""
+        return self._at_reference(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads, True)
+
+    def _at_reference(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
+                      ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray], threads: int | None,
+                      with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None, dict[str, float]]:
+        """`_estimate` resized to the reference image (bilinear) -> (inv, confidence or None, timings)."""
         t0 = time.perf_counter()
-        inv, timings = self.estimate(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads)
+        inv, conf, timings = self._estimate(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads, with_confidence)
         h, w = ref_rgb.shape[:2]
         if inv.shape != (h, w):
             inv = cv2.resize(inv, (w, h), interpolation=cv2.INTER_LINEAR)
+            if conf is not None:
+                conf = np.clip(cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
-        return inv.astype(np.float32, copy=False), timings
+        return inv.astype(np.float32, copy=False), conf, timings
 
     def estimate(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
                  ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray],
@@ -223,6 +243,13 @@ class Predictor:
         hybrid), not resized to the reference image -> (inverse depth (1/m), timings in ms:
         cost_volume_ms, network_ms (the network or the classical method), refine_ms (the hybrid's
         refinement, else 0), total_ms). Thread-safe as `predict_timed`."""
+        inv, _, timings = self._estimate(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads, False)
+        return inv, timings
+
+    def _estimate(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
+                  ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray], threads: int | None,
+                  with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None, dict[str, float]]:
+        """`estimate`, and with_confidence the estimate's confidence from its cost volume at the same resolution."""
         t0 = time.perf_counter()
         ref_norm, cost = self.cost_volume(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, threads)
         if self.device.type == "cuda":  # kernels run asynchronously: wait, or the split below is wrong
@@ -233,5 +260,10 @@ class Predictor:
         if self.depth_method.refines:
             inv = self.refine(ref_rgb, meas_rgbs, K, ref_c2w, meas_c2ws, inv, cost, threads)
         t3 = time.perf_counter()
-        return inv, {"cost_volume_ms": (t1 - t0) * 1e3, "network_ms": (t2 - t1) * 1e3, "refine_ms": (t3 - t2) * 1e3,
-                     "total_ms": (t3 - t0) * 1e3}
+        conf = confidence_map(cost, self.inv_depths, inv) if with_confidence else None
+        t4 = time.perf_counter()
+        timings = {"cost_volume_ms": (t1 - t0) * 1e3, "network_ms": (t2 - t1) * 1e3, "refine_ms": (t3 - t2) * 1e3,
+                   "total_ms": (t4 - t0) * 1e3}
+        if with_confidence:
+            timings["confidence_ms"] = (t4 - t3) * 1e3
+        return inv, conf, timings

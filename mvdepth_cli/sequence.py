@@ -184,10 +184,10 @@ def _execute(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfi
     workers, threads = plan_workers(predictor.device, config.workers)
 
     def predict(job: Job, ref_rgb: np.ndarray, meas_rgbs: list[np.ndarray],
-                threads_each: int | None) -> tuple[np.ndarray, dict[str, float]]:
+                threads_each: int | None) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         frame, meas = seq.frames[job.index], [seq.frames[m] for m in job.meas]
-        return predictor.predict_timed(ref_rgb, meas_rgbs, [frame.K] + [f.K for f in meas], frame.world_T_cam,
-                                       [f.world_T_cam for f in meas], threads_each)
+        return predictor.predict_with_confidence(ref_rgb, meas_rgbs, [frame.K] + [f.K for f in meas],
+                                                 frame.world_T_cam, [f.world_T_cam for f in meas], threads_each)
 
     near_m, far_m = predictor.settings.min_depth, predictor.settings.max_depth
     executor = OrderedExecutor(seq, plan.steps, out, predict, workers, threads, config.max_frames)

@@ -36,7 +36,9 @@ class SequenceConfig:
     before predicting frame max_frames + 1; workers: frames predicted at once (None:
     `sequence_stream.plan_workers`); pose_convention / pose_direction: how the folder holds its
     poses; format / intrinsics: the folder's layout and a K overriding its own; images / scale: a
-    COLMAP model's image folder and metres per model unit (`datasets.open_sequence`).
+    COLMAP model's image folder and metres per model unit (`datasets.open_sequence`);
+    min_confidence: depths of lower confidence (S.confidence.png, 0-1) are 0 in the depth PNGs and
+    left out of the point clouds (0: none).
     """
 
     format: str = "auto"
@@ -59,13 +61,15 @@ class SequenceConfig:
     pose_direction: str = "c2w"
     images: str | Path | None = None
     scale: float | None = None
+    min_confidence: float = 0.0
 
     def check(self) -> None:
         """Raise a one-line `MvdepthError` for a setting out of range."""
         checks = (("--min-angle", self.min_angle, 0 <= self.min_angle <= 180),
                   ("--min-baseline", self.min_baseline, self.min_baseline >= 0),
                   ("--measurements", self.measurements, self.measurements >= 1),
-                  ("--every", self.every, self.every >= 1), ("--depth-scale", self.depth_scale, self.depth_scale > 0))
+                  ("--every", self.every, self.every >= 1), ("--depth-scale", self.depth_scale, self.depth_scale > 0),
+                  ("--min-confidence", self.min_confidence, 0 <= self.min_confidence <= 1))
         for name, value, ok in checks:
             if not (ok and math.isfinite(value)):
                 raise MvdepthError(f"{name} {value} is out of range")
@@ -80,6 +84,7 @@ class SequenceConfig:
                 "min_angle_deg": float(self.min_angle), "min_baseline_m": float(self.min_baseline),
                 "measurements": int(self.measurements), "every": int(self.every),
                 "depth_scale": float(self.depth_scale), "point_cloud": bool(self.point_cloud),
+                "min_confidence": float(self.min_confidence),
                 "eval_depth_range_m": [MIN_DEPTH_M, MAX_DEPTH_M]}
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from .atomic import StagedFile
 from .cameras_io import CameraRecord, camera_units, frame_timestamp, write_folder_cameras
+from .confidence import confidence_codes, masked_inverse_depth
 from .datasets import Sequence
 from .depth_io import PlyStream, inverse_to_depth, write_ply
 from .errors import MvdepthError, file_error
@@ -101,14 +102,17 @@ def score(seq: Sequence, i: int, inv_depth: np.ndarray, gt_depth: np.ndarray) ->
 
 
 def write_frame_files(out: Path, name: str, inv: np.ndarray, rgb: np.ndarray, K: np.ndarray, depth_scale: float,
-                      point_cloud: bool, clipped: list[str]) -> None:
+                      point_cloud: bool, clipped: list[str], confidence: np.ndarray | None = None,
+                      min_confidence: float = 0.0) -> None:
     """A frame's files (run by the `Writer` thread): all of them or none. Appends `name` to
-    `clipped` when its depth PNG has depths that do not fit uint16."""
+    `clipped` when its depth PNG has depths that do not fit uint16. Depths of confidence below
+    `min_confidence` are left out of the depth PNG and the frame's points."""
     ply = out / f"{name}{POINTS_SUFFIX}"
     if point_cloud:  # before the EXR, whose presence marks a complete frame
-        write_ply(ply, *frame_points(inv, rgb, K))
+        codes = None if confidence is None else confidence_codes(confidence)
+        write_ply(ply, *frame_points(masked_inverse_depth(inv, codes, min_confidence), rgb, K))
     try:
-        if write_frame_outputs(out, name, inv, depth_scale).n_clipped > 0:
+        if write_frame_outputs(out, name, inv, depth_scale, confidence, min_confidence).n_clipped > 0:
             clipped.append(name)
     except BaseException:
         if point_cloud:  # write_frame_outputs removes its own files
@@ -149,7 +153,8 @@ class FrameRecorder:
         f, unit = self.seq.frames[frame.step.index], self.seq.depth_unit_m
         inv = frame.inv_depth * unit if unit != 1.0 else frame.inv_depth
         return functools.partial(write_frame_files, self.out, f.name, inv, frame.rgb, f.K,
-                                 self.config.depth_scale, self.config.point_cloud, self.clipped)
+                                 self.config.depth_scale, self.config.point_cloud, self.clipped, frame.confidence,
+                                 self.config.min_confidence)
 
     def record(self, frame: InFlight) -> None:
         """A settled frame: its row, and for a job its metrics, points and tallies."""
@@ -185,7 +190,9 @@ class FrameRecorder:
         t1 = time.perf_counter()
         if self._world is not None:
             f = self.seq.frames[job.index]
-            points_n3, colours_n3 = world_points(inv, frame.rgb, f.K, f.world_T_cam)
+            codes = None if frame.confidence is None else confidence_codes(frame.confidence)
+            points_n3, colours_n3 = world_points(masked_inverse_depth(inv, codes, self.config.min_confidence),
+                                                 frame.rgb, f.K, f.world_T_cam)
             self._world.add(points_n3 / unit if unit != 1.0 else points_n3, colours_n3)
         self.stage_s["metrics"] += t1 - t0
         self.stage_s["points"] += time.perf_counter() - t1

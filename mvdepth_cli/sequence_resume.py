@@ -18,7 +18,7 @@ from .sequence_plan import FRAMES_CSV, RUN_STATE, SUMMARY_JSON, TIMING_JSON
 from .sequence_report import dump_json
 
 # The settings that change a frame's files: outputs of a run with other values are not resumed.
-OUTPUT_SETTINGS = ("min_angle_deg", "min_baseline_m", "measurements", "depth_scale")
+OUTPUT_SETTINGS = ("min_angle_deg", "min_baseline_m", "measurements", "depth_scale", "min_confidence")
 
 
 def remove_stale_temps(out_dir: Path) -> int:

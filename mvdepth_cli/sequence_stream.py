@@ -66,7 +66,8 @@ class FrameWorkers:
 class InFlight:
     """A step between reading and settling: a `Skip`, or a `Job` with its inputs (`item`), its image,
     the time spent waiting for them (s) and its prediction (`future`; None when resumed). Settling
-    fills `inv_depth` (1/m: predicted, or read from its EXR) and, when predicted, `timings` (ms)."""
+    fills `inv_depth` (1/m: predicted, or read from its EXR), `confidence` ((H, W) float32 in [0, 1]:
+    predicted, or read from S.confidence.png) and, when predicted, `timings` (ms)."""
 
     step: Job | Skip
     item: Loaded | None = None
@@ -75,6 +76,7 @@ class InFlight:
     wait_s: float = 0.0
     inv_depth: np.ndarray | None = None
     timings: dict[str, float] | None = None
+    confidence: np.ndarray | None = None
 
     def ready(self) -> bool:
         return self.future is None or self.future.done()
@@ -89,13 +91,14 @@ class FrameSink(Protocol):
     def discard(self) -> None: ...
 
 
-Predict = Callable[[Job, np.ndarray, list[np.ndarray], int | None], tuple[np.ndarray, dict[str, float]]]
+Predict = Callable[[Job, np.ndarray, list[np.ndarray], int | None],
+                   tuple[np.ndarray, np.ndarray | None, dict[str, float]]]
 
 
 class OrderedExecutor:
     """Runs a plan's steps and hands them to a `FrameSink` in frame order.
 
-    `predict(job, ref_rgb, meas_rgbs, threads) -> (inv_depth, timings)` runs on `workers` threads
+    `predict(job, ref_rgb, meas_rgbs, threads) -> (inv_depth, confidence or None, timings)` runs on `workers` threads
     at once (`threads` each; see `plan_workers`); a settled prediction's files go to the writer
     thread before the sink records it. It owns the frames in flight (at most one more prediction
     than workers waits), the images still to be used, `max_frames` (stop before predicting one
@@ -174,8 +177,8 @@ class OrderedExecutor:
 
     def _settle(self, frame: InFlight, sink: FrameSink) -> None:
         if frame.future is not None:
-            frame.inv_depth, frame.timings = frame.future.result()
+            frame.inv_depth, frame.confidence, frame.timings = frame.future.result()
             self._writer.submit(sink.write_task(frame))
         elif frame.item is not None:
-            frame.inv_depth = frame.item.inv_depth
+            frame.inv_depth, frame.confidence = frame.item.inv_depth, frame.item.confidence
         sink.record(frame)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .confidence import confidence_from_codes, read_confidence_png
 from .datasets import Sequence
 from .depth_io import read_exr
 from .errors import file_error
@@ -26,7 +27,8 @@ WRITE_QUEUE_SIZE = 2  # frames whose files may still be being written while the 
 @dataclass
 class Loaded:
     """What a job needs, read ahead: images not sent before, images no later job uses (release),
-    ground-truth depth (m) and, for a resumed frame, its inverse depth (1/m) from the EXR."""
+    ground-truth depth (m) and, for a resumed frame, its inverse depth (1/m) from the EXR and its
+    confidence ([0, 1], as written) from S.confidence.png."""
 
     job: Job
     images: dict[int, np.ndarray]
@@ -34,6 +36,7 @@ class Loaded:
     gt_depth: np.ndarray | None
     inv_depth: np.ndarray | None
     load_s: float
+    confidence: np.ndarray | None = None
 
 
 class Prefetcher:
@@ -69,9 +72,11 @@ class Prefetcher:
                 held.update(images)
                 release = tuple(k for k in job.needs if last_use[k] == p)
                 held.difference_update(release)
-                inv = read_exr(output_paths(self.out_dir, self.seq.frames[job.index].name)[0]) if job.resume else None
+                files = output_paths(self.out_dir, self.seq.frames[job.index].name)
+                inv = read_exr(files[0]) if job.resume else None
+                conf = confidence_from_codes(read_confidence_png(files[3])) if job.resume else None
                 gt = self.seq.load_depth(job.index)
-                if not self._put(Loaded(job, images, release, gt, inv, time.perf_counter() - t0)):
+                if not self._put(Loaded(job, images, release, gt, inv, time.perf_counter() - t0, conf)):
                     return
         except BaseException as e:  # handed to the consumer, which raises it
             self._put(e)

@@ -248,8 +248,8 @@ def test_predict_outputs_are_byte_identical_across_runs(scene: dict, tmp_path: P
                     "--out", out, *extra]
             assert invoke(*args).exit_code == 0
             runs.append({p.name: p.read_bytes() for p in sorted(out.iterdir())})
-        assert sorted(runs[0]) == ["cameras.json", "ref.depth.png", "ref.invdepth.exr", "ref.preview.png",
-                                   "trajectory.txt"]
+        assert sorted(runs[0]) == ["cameras.json", "ref.confidence.png", "ref.depth.png", "ref.invdepth.exr",
+                                   "ref.preview.png", "trajectory.txt"]
         assert runs[0] == runs[1], label
 
 
@@ -408,7 +408,7 @@ def test_sequence_disk_full_mid_run_leaves_only_whole_frames(tmp_path: Path, tin
 
     def replace(src, dst):  # noqa: ANN001
         calls.append(dst)
-        if len(calls) == 6:  # run state, frame 1's three files, then frame 2's second file
+        if len(calls) == 7:  # run state, frame 1's four files, then frame 2's second file
             raise OSError(28, "No space left on device")
         return real_replace(src, dst)
 

@@ -21,6 +21,7 @@ from click.testing import CliRunner
 from mvdepth_cli import __version__
 from mvdepth_cli.cameras_io import read_cameras
 from mvdepth_cli.cli import cli
+from mvdepth_cli.confidence import read_confidence_png
 from mvdepth_cli.datasets import open_sequence
 from mvdepth_cli.depth_io import read_depth_png, read_exr
 from mvdepth_cli.geometry import make_K, plane_homographies, pose_from_tq, relative_pose, rot_to_quat
@@ -115,7 +116,7 @@ def test_run_writes_every_expected_file(reference) -> None:
     out, result = reference
     assert "layout: dvmvs (auto-detected)" in result.output
     assert "metrics over 12 frames" in result.output
-    per_frame = (".invdepth.exr", ".depth.png", ".preview.png", ".points.ply")
+    per_frame = (".invdepth.exr", ".depth.png", ".preview.png", ".confidence.png", ".points.ply")
     expected = {f"{n}{s}" for n in NAMES[2:14] for s in per_frame}
     expected |= {"frames.csv", "summary.json", "timing.json", "sequence.points.ply", RUN_STATE, "cameras.json",
                  "trajectory.txt"}
@@ -203,7 +204,7 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
     # precision auto, as the CLI's runs (bf16 on CPUs with AMX or AVX512-BF16): a frame made at
     # another precision is not reused
     predictor = Predictor(weights=weights, precision="auto")
-    real_predict, calls = predictor.predict_timed, []
+    real_predict, calls = predictor.predict_with_confidence, []
 
     def crash_after_five(*args, **kwargs):
         if len(calls) == 5:
@@ -211,7 +212,7 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
         calls.append(1)
         return real_predict(*args, **kwargs)
 
-    predictor.predict_timed = crash_after_five  # what the sequence's workers call
+    predictor.predict_with_confidence = crash_after_five  # what the sequence's workers call
     with pytest.raises(RuntimeError, match="simulated crash"):
         run_sequence(hand_folder, out, weights=weights, predictor=predictor, point_cloud=True, progress=False)
     left = sorted(os.listdir(out))
@@ -226,8 +227,8 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
     result = invoke("sequence", hand_folder, "--out", out, "--weights", weights, "--point-cloud")
     assert result.exit_code == 0, result.output
     assert "(7 already done)" in result.output
-    for name in ("frames.csv", "summary.json", "sequence.points.ply", "00009.invdepth.exr", "cameras.json",
-                 "trajectory.txt"):
+    for name in ("frames.csv", "summary.json", "sequence.points.ply", "00009.invdepth.exr", "00009.confidence.png",
+                 "cameras.json", "trajectory.txt"):
         assert (out / name).read_bytes() == (reference[0] / name).read_bytes(), name
     # a run with another method does not take these frames as its own, nor keeps their cameras
     stopped = run_sequence(hand_folder, out, method="planesweep", progress=False, every=6, max_frames=1)
@@ -237,6 +238,36 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
     assert [c.stem for c in read_cameras(out)] == ["00006", "00012"]
     redo = invoke("sequence", hand_folder, "--out", out, "--weights", weights, "--no-resume")
     assert redo.exit_code == 0 and json.loads((out / "timing.json").read_text())["n_resumed"] == 0
+
+
+def test_min_confidence_masks_the_depth_pngs_and_clouds_not_the_exrs(hand_folder: Path, tmp_path: Path) -> None:
+    # SGM: the tiny random network is sure of nothing (confidence 0 everywhere, as it should be)
+    full, out, resumed = tmp_path / "full", tmp_path / "masked", tmp_path / "resumed"
+    args = ("--method", "sgm", "--point-cloud")
+    assert invoke("sequence", hand_folder, "--out", full, *args).exit_code == 0
+    assert invoke("sequence", hand_folder, "--out", out, *args, "--min-confidence", 0.6).exit_code == 0
+    n_masked = 0
+    for name in NAMES[2:14]:
+        for suffix in (".invdepth.exr", ".confidence.png", ".preview.png"):  # as estimated
+            assert (out / f"{name}{suffix}").read_bytes() == (full / f"{name}{suffix}").read_bytes()
+        codes = read_confidence_png(out / f"{name}.confidence.png")
+        depth, depth_all = (read_depth_png(d / f"{name}.depth.png", 5000.0) for d in (out, full))
+        low = codes / 255.0 < 0.6
+        assert (depth[low] == 0).all() and np.array_equal(depth[~low], depth_all[~low])
+        n_masked += int(low.sum())
+    assert 0.05 * 12 * W * H < n_masked < 0.95 * 12 * W * H  # some pixels masked, not all
+    assert len((out / "sequence.points.ply").read_bytes()) < len((full / "sequence.points.ply").read_bytes())
+    assert json.loads((out / "summary.json").read_text())["settings"]["min_confidence"] == 0.6
+    # resumed frames mask their points by the confidence read back: the same cloud
+    stopped = run_sequence(hand_folder, resumed, method="sgm", point_cloud=True, min_confidence=0.6,
+                           progress=False, max_frames=4)
+    assert not stopped.complete
+    result = invoke("sequence", hand_folder, "--out", resumed, *args, "--min-confidence", 0.6)
+    assert result.exit_code == 0 and "(4 already done)" in result.output, result.output
+    for name in ("sequence.points.ply", "00009.points.ply", "00003.points.ply", "00003.depth.png", "frames.csv"):
+        assert (resumed / name).read_bytes() == (out / name).read_bytes(), name
+    assert_one_line_error(invoke("sequence", hand_folder, "--out", tmp_path / "bad", "--min-confidence", 1.5),
+                          "--min-confidence")
 
 
 def _complete_file(path: Path) -> bool:
@@ -263,7 +294,7 @@ def test_frames_predicted_at_once_give_the_same_files_in_frame_order(reference, 
     threads_before = torch.get_num_threads()
     for workers in (1, 3):
         predictor = Predictor(weights=weights, precision="auto")  # as the CLI's reference run
-        real_predict, rng, order = predictor.predict_timed, random.Random(workers), []
+        real_predict, rng, order = predictor.predict_with_confidence, random.Random(workers), []
 
         def late(*args, **kwargs):  # finishes out of order: later frames often before earlier ones
             time.sleep(rng.uniform(0.0, 0.03))
@@ -271,7 +302,7 @@ def test_frames_predicted_at_once_give_the_same_files_in_frame_order(reference, 
             order.append(float(result[0].sum()))
             return result
 
-        predictor.predict_timed = late
+        predictor.predict_with_confidence = late
         out = tmp_path / f"w{workers}"
         run_sequence(hand_folder, out, predictor=predictor, weights=weights, point_cloud=True, progress=False,
                      workers=workers)

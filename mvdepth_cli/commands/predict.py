@@ -31,13 +31,18 @@ from .pose_options import pose_options
                    "else fp32.")
 @click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=5000.0, show_default=True,
               help="Depth PNG units per metre (5000 = TUM, 1000 = millimetres).")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Depths whose confidence (S.confidence.png, 0-1) is below this are 0 (invalid) in the depth PNG; "
+                   "the EXR keeps them.")
 @pose_options
 def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[str, ...], weights: Path | None,
-            out_dir: Path, method: str, device: str, precision: str, depth_scale: float, pose_convention: str,
-            pose_direction: str) -> None:
+            out_dir: Path, method: str, device: str, precision: str, depth_scale: float, min_confidence: float,
+            pose_convention: str, pose_direction: str) -> None:
     """Depth map of REF from one or more MEAS images with known poses and intrinsics.
 
-    Writes REF_STEM.invdepth.exr (1/m), REF_STEM.depth.png (uint16) and REF_STEM.preview.png.
+    Writes REF_STEM.invdepth.exr (1/m), REF_STEM.depth.png (uint16), REF_STEM.preview.png and
+    REF_STEM.confidence.png (uint8, confidence x 255), and the reference's camera in cameras.json
+    and trajectory.txt.
 
     Example: mvdepth predict ref.png meas1.png meas2.png --poses poses.txt --intrinsics K.txt --out out/
     """
@@ -45,7 +50,8 @@ def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[st
 
     result = predict_files(ref, list(meas), poses, list(intrinsics), out_dir, weights=weights, device=device,
                            precision=precision, method=method, depth_scale=depth_scale,
-                           pose_convention=pose_convention, pose_direction=pose_direction)
+                           pose_convention=pose_convention, pose_direction=pose_direction,
+                           min_confidence=min_confidence)
     inv = result.inv_depth
     ok = inv[inv > 0]
     depth = f"median depth {1.0 / float(np.median(ok)):.2f} m" if ok.size else "no valid depth"

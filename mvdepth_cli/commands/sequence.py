@@ -52,6 +52,9 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="Also write S.points.ply (camera frame) and sequence.points.ply (world frame), subsampled.")
 @click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=5000.0, show_default=True,
               help="Depth PNG units per metre (5000 = TUM, 1000 = millimetres).")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Depths whose confidence (S.confidence.png, 0-1) is below this are 0 (invalid) in the depth PNGs "
+                   "and left out of the point clouds; the EXRs keep them.")
 @pose_options
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Frames predicted at once [default: 2 on a CPU with 2+ cores, each with half of the threads; "
@@ -60,13 +63,15 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
 def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: str, intrinsics: str | None,
             weights: Path | None, method: str, min_angle: float, min_baseline: float, measurements: int, every: int,
             device: str, precision: str, no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None,
-            quiet: bool, pose_convention: str, pose_direction: str, images: Path | None, scale: float | None) -> None:
+            quiet: bool, pose_convention: str, pose_direction: str, images: Path | None, scale: float | None,
+            min_confidence: float) -> None:
     """Depth maps for every frame of a posed sequence FOLDER (TUM RGB-D, 7-Scenes, DeepVideoMVS/ScanNet
     export, Nerfstudio transforms.json, COLMAP model, or images with a pose file), choosing measurement
     frames as the paper's system does.
 
-    Writes S.invdepth.exr, S.depth.png, S.preview.png per frame, and frames.csv, summary.json,
-    timing.json in --out. A rerun resumes: frames already complete are not recomputed.
+    Writes S.invdepth.exr, S.depth.png, S.preview.png, S.confidence.png per frame, and frames.csv,
+    summary.json, timing.json, cameras.json, trajectory.txt in --out. A rerun resumes: frames already
+    complete are not recomputed.
 
     Several FOLDERs, or --recursive: every sequence into OUT/<name>/ (a name shared by several folders:
     the later ones get -2, -3, ...), then OUT/summary.json and OUT/sequences.csv; under torchrun or a
@@ -88,7 +93,7 @@ def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: s
                  device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
                  depth_scale=depth_scale, progress=not quiet,
                  workers=workers, pose_convention=pose_convention, pose_direction=pose_direction,
-                 images=images, scale=scale)
+                 images=images, scale=scale, min_confidence=min_confidence)
     if result is None:  # several sequences: run_many has reported them
         return
     counts, timing = result.summary["counts"], result.timing

@@ -15,7 +15,7 @@ from ..undistort import Undistortion
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 # Outputs of `mvdepth` itself, never taken as input images.
-_OUTPUT_SUFFIXES = (".depth.png", ".preview.png", ".invdepth.exr")
+_OUTPUT_SUFFIXES = (".depth.png", ".preview.png", ".invdepth.exr", ".confidence.png")
 
 
 @dataclass
