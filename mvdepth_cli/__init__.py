@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING, Any
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
+    from .mapper import Mapper
     from .predictor import Predictor
 
 
@@ -15,7 +16,11 @@ def __getattr__(name: str) -> Any:
         from .predictor import Predictor
 
         return Predictor
+    if name == "Mapper":
+        from .mapper import Mapper
+
+        return Mapper
     raise AttributeError(name)
 
 
-__all__ = ["Predictor", "__version__"]
+__all__ = ["Mapper", "Predictor", "__version__"]
