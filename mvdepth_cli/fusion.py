@@ -92,12 +92,13 @@ def _depth_frame(out: Path, cam: CameraRecord, image: Callable[[str], np.ndarray
 
 def fuse_folder(out_dir: str | Path, voxel_m: float = 0.02, trunc_m: float | None = None,
                 max_depth_m: float = 4.0, min_confidence: float | None = None, images: ImageSource = None,
-                device: str = "cpu") -> Mesh:
+                device: str = "cpu", min_views: int = 2) -> Mesh:
     """TSDF fusion of an output folder's depth maps -> Mesh (see the module docstring).
 
     voxel_m: voxel edge (m); trunc_m: truncation distance (m; None: 4 voxels); max_depth_m: depths
     beyond it are left out (m); min_confidence: pixels of lower confidence (0-1, `S.confidence.png`)
-    left out; images: the frames' colours; device: torch device of the voxel grid (cpu, cuda)."""
+    left out; images: the frames' colours; device: torch device of the voxel grid (cpu, cuda);
+    min_views: frames that must observe a voxel for it to be meshed."""
     out = Path(out_dir)
     if not out.is_dir():
         raise file_error(out, "is not a folder (give the --out folder of mvdepth sequence)")
@@ -116,4 +117,7 @@ def fuse_folder(out_dir: str | Path, voxel_m: float = 0.02, trunc_m: float | Non
         for cam in cameras.frames:
             yield _depth_frame(out, cam, image, min_confidence)
 
-    return fuse(frames, voxel_m / unit, None if trunc_m is None else trunc_m / unit, max_depth_m / unit, device)
+    if min_views < 1:
+        raise MvdepthError(f"--min-views must be at least 1, got {min_views}")
+    return fuse(frames, voxel_m / unit, None if trunc_m is None else trunc_m / unit, max_depth_m / unit, device,
+                min_views=min_views)

@@ -205,8 +205,8 @@ class TSDFVolume:
                                f"{4 * self.max_voxels:,}: use a larger voxel or a smaller maximum depth")
         return blocks, lo
 
-    def _dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The stored blocks in their bounding box -> (tsdf, observed, first voxel's ijk)."""
+    def _dense(self, min_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The stored blocks in their bounding box -> (tsdf, observed (weight > min_weight), first voxel's ijk)."""
         blocks, lo = self._box()
         dims = (blocks.max(0) - lo + 1) * BLOCK
         tsdf, seen = np.ones(dims, np.float32), np.zeros(dims, bool)
@@ -214,12 +214,12 @@ class TSDFVolume:
         local = _LOCAL.numpy()
         ijk = (at[:, None] + local[None]).reshape(-1, 3)
         tsdf[tuple(ijk.T)] = self.tsdf.cpu().numpy().reshape(-1)
-        seen[tuple(ijk.T)] = self.weight.cpu().numpy().reshape(-1) > 0
+        seen[tuple(ijk.T)] = self.weight.cpu().numpy().reshape(-1) > min_weight
         return tsdf, seen, lo * BLOCK
 
-    def mesh(self) -> Mesh:
+    def mesh(self, min_weight: float = 0.0) -> Mesh:
         """Marching cubes at level 0 -> Mesh (vertices in world units, colours of the nearest voxel),
-        only triangles between observed voxels."""
+        only triangles between voxels of weight over `min_weight` (observed by more frames than it)."""
         try:
             from skimage.measure import marching_cubes
         except ImportError:
@@ -227,7 +227,7 @@ class TSDFVolume:
         empty = Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8))
         if len(self.keys) == 0:
             return empty
-        tsdf, seen, origin = self._dense()
+        tsdf, seen, origin = self._dense(min_weight)
         if not seen.any() or tsdf[seen].min() > 0 or tsdf[seen].max() < 0:
             return empty
         verts, faces, _normals, _values = marching_cubes(tsdf, level=0.0, mask=seen, allow_degenerate=False,
@@ -253,10 +253,12 @@ class TSDFVolume:
 
 
 def fuse(frames: Callable[[], Iterator[DepthFrame]], voxel: float, trunc: float | None = None,
-         max_depth: float = 4.0, device: str = "cpu", max_voxels: int = MAX_VOXELS) -> Mesh:
+         max_depth: float = 4.0, device: str = "cpu", max_voxels: int = MAX_VOXELS, min_views: int = 2) -> Mesh:
     """TSDF fusion of the views `frames()` yields (called twice: the blocks near all frames' points
     are allocated first, then the frames integrated) -> Mesh. trunc: the truncation distance (None:
-    4 voxels); lengths in the poses' units."""
+    4 voxels); lengths in the poses' units. min_views: a voxel is meshed where at least this many
+    frames observed it (their total weight, with per-pixel weights): 2 drops most of what one
+    frame's errors alone put there."""
     trunc = 4.0 * voxel if trunc is None else trunc
     volume = TSDFVolume(voxel, trunc, device, max_voxels)
     blocks = [volume.frame_blocks(frame, max_depth) for frame in frames()]
@@ -266,4 +268,4 @@ def fuse(frames: Callable[[], Iterator[DepthFrame]], voxel: float, trunc: float 
     volume._box()  # a box too large to mesh is refused before the work
     for frame, keys in zip(frames(), blocks):
         volume.integrate(frame, max_depth, keys)
-    return volume.mesh()
+    return volume.mesh(min_weight=min_views - 1)

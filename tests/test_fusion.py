@@ -77,7 +77,7 @@ def test_box_room_fuses_within_one_voxel_of_its_walls(voxel):
     from scipy.spatial import cKDTree
 
     frames = box_frames(room_cameras())
-    mesh = fuse(lambda: iter(frames), voxel, max_depth=5.0)
+    mesh = fuse(lambda: iter(frames), voxel, max_depth=5.0, min_views=1)
     assert len(mesh.faces) > 1000 and mesh.faces.max() < len(mesh.vertices)
     assert wall_distance(mesh.vertices.astype(np.float64)).max() < voxel  # accurate: every vertex
     gaps, _ = cKDTree(mesh.vertices).query(wall_samples())
@@ -89,12 +89,12 @@ def test_unseen_space_makes_no_surface_and_max_depth_is_obeyed():
     frames = box_frames(room_cameras(4))
     with pytest.raises(MvdepthError, match="no valid depth up to 0.5"):  # the walls are 0.9+ m away
         fuse(lambda: iter(frames), 0.08, max_depth=0.5)
-    mesh = fuse(lambda: iter(frames), 0.08, max_depth=1.25)
+    mesh = fuse(lambda: iter(frames), 0.08, max_depth=1.25, min_views=1)
     cams = np.array([T[:3, 3] for T in room_cameras(4)])
     # no vertex beyond the maximum depth from every camera (1.5: the corner rays' length over z; + trunc)
     far = np.min(np.linalg.norm(mesh.vertices[:, None] - cams[None], axis=-1), 1)
     assert len(mesh.faces) > 0 and far.max() < 1.25 * 1.5 + 4 * 0.08
-    assert len(mesh.faces) < 0.8 * len(fuse(lambda: iter(frames), 0.08, max_depth=5.0).faces)
+    assert len(mesh.faces) < 0.8 * len(fuse(lambda: iter(frames), 0.08, max_depth=5.0, min_views=1).faces)
     volume = TSDFVolume(0.1, 0.3)
     assert len(volume.mesh().faces) == 0  # nothing integrated: no surface
 
@@ -120,6 +120,15 @@ def _room_folder(tmp_path, with_confidence: bool = False):
         records.append(CameraRecord(stem, W, H, K, T))
     write_folder_cameras(out, records)
     return out, images
+
+
+def test_a_surface_one_frame_alone_saw_is_left_out_by_min_views():
+    frames = box_frames(room_cameras())
+    wrong = DepthFrame(np.full((H, W), 0.5, np.float32), K, frames[0].world_T_cam, frames[0].rgb)  # a phantom wall
+    phantom = fuse(lambda: iter([*frames, wrong]), 0.05, max_depth=5.0, min_views=1)
+    assert wall_distance(phantom.vertices.astype(np.float64)).max() > 0.3  # the phantom is meshed
+    kept = fuse(lambda: iter([*frames, wrong]), 0.05, max_depth=5.0, min_views=2)
+    assert len(kept.faces) > 1000 and wall_distance(kept.vertices.astype(np.float64)).max() < 0.05
 
 
 def test_fuse_folder_and_the_command_write_the_coloured_mesh(tmp_path):

@@ -19,11 +19,13 @@ import click
               help="Depths beyond it are left out (m).")
 @click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
               help="Leave out pixels whose confidence (S.confidence.png) is below it (0-1).")
+@click.option("--min-views", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Mesh only voxels observed by at least this many frames (1: every depth map's surface).")
 @click.option("--images", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder of the frames' colour images, named by stem (S.png, S.jpg) [default: a grey mesh].")
 @click.option("--device", default="cpu", show_default=True, help="Where the voxel grid lives: cpu, cuda or auto.")
 def command(out_dir: Path, mesh_path: Path, voxel: float, trunc: float | None, max_depth: float,
-            min_confidence: float | None, images: Path | None, device: str) -> None:
+            min_confidence: float | None, min_views: int, images: Path | None, device: str) -> None:
     """Fuse the depth maps of an output folder of `mvdepth sequence` (its cameras.json and
     S.invdepth.exr) into one coloured triangle mesh by TSDF fusion and marching cubes.
 
@@ -35,7 +37,7 @@ def command(out_dir: Path, mesh_path: Path, voxel: float, trunc: float | None, m
 
     t0 = time.perf_counter()
     mesh = fuse_folder(out_dir, voxel_m=voxel, trunc_m=trunc, max_depth_m=max_depth, min_confidence=min_confidence,
-                       images=images, device=str(resolve_device(device)))
+                       images=images, device=str(resolve_device(device)), min_views=min_views)
     if len(mesh) == 0:
         raise MvdepthError(f"{out_dir}: the fused depth maps hold no surface (try a larger --voxel or --max-depth)")
     write_mesh_ply(mesh_path, mesh)

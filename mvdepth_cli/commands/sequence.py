@@ -8,6 +8,7 @@ import click
 
 from ..datasets import FORMATS
 from ..predictor import DEFAULT_METHOD, METHODS
+from .after_options import after_options, check_after_options, live_sink, write_mesh
 from .pose_options import pose_options
 
 _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "sc-inv", ".4f"),
@@ -60,11 +61,12 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="Frames predicted at once [default: 2 on a CPU with 2+ cores, each with half of the threads; "
                    "1 on a GPU]. The files do not depend on it.")
 @click.option("--quiet", is_flag=True, help="No progress bar or notes.")
+@after_options
 def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: str, intrinsics: str | None,
             weights: Path | None, method: str, min_angle: float, min_baseline: float, measurements: int, every: int,
             device: str, precision: str, no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None,
             quiet: bool, pose_convention: str, pose_direction: str, images: Path | None, scale: float | None,
-            min_confidence: float) -> None:
+            min_confidence: float, mesh: Path | None, voxel: float, rerun: str | None) -> None:
     """Depth maps for every frame of a posed sequence FOLDER (TUM RGB-D, 7-Scenes, DeepVideoMVS/ScanNet
     export, Nerfstudio transforms.json, COLMAP model, or images with a pose file), choosing measurement
     frames as the paper's system does.
@@ -82,12 +84,14 @@ def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: s
     from ..sequence import SUMMARY_JSON, run_sequence
 
     say = (lambda _msg: None) if quiet else (lambda msg: click.echo(msg, err=True))
+    check_after_options(0 if recursive else len(folders), mesh, rerun)
+    reader = dict(format=layout, intrinsics=intrinsics, images=images, scale=scale)  # --mesh's colours
     if recursive or len(folders) > 1:
         from .many import run_many
 
         run = functools.partial(run_many, folders, recursive, say)
     else:
-        run = functools.partial(run_sequence, folders[0], log=say)
+        run = functools.partial(run_sequence, folders[0], log=say, wrap_sink=live_sink(rerun))
     result = run(out_dir, format=layout, intrinsics=intrinsics, weights=weights, method=method,
                  min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
                  device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
@@ -113,4 +117,6 @@ def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: s
     if scale.get("depth_unit") == "model units":
         click.echo(f"depths are in the COLMAP model's own units (scaled by {scale['metres_per_unit']:.4g} internally to "
                    "the network's depths; --scale S, metres per unit, writes metres)")
+    if mesh is not None and result.complete:
+        click.echo(write_mesh(result.out_dir, mesh, voxel, min_confidence, folders[0], reader))
     click.echo(f"wrote {result.out_dir}")
