@@ -2,11 +2,12 @@
 """How the hybrid's windows were chosen: candidates on generated scenes of their own seeds.
 
 Runs the shipped network once per scene (320x256, two measurement frames, scenes from seed
-30,000,000 on: no training run, test or other benchmark uses them) in six kinds: ordinary (sensor
+30,000,000 on: no training run, test or other benchmark uses them) in six kinds (`--kinds`): ordinary (sensor
 noise, blur, vignetting, exposure change, as in training), light (the same effects at 20 %:
 `SceneGenerator(sensor=0.2)`) and clean renderings, each also with the
 measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
-and 5 mm of translation per axis, one sigma; the images rendered from the true poses), then the
+and 5 mm of translation per axis, one sigma; the images rendered from the true poses; `--kinds` may
+add clean+pose3 and light+pose3, three times those errors), then the
 refinement (`refine.hybrid_refine`) with every candidate (window, P2), and per
 image the rules "candidate A where the residual of the network's cost volume
 (`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", windows narrowing
@@ -41,17 +42,21 @@ CANDIDATES = [(0, 16.0, None), (2, 16.0, None), (3, 16.0, None), (5, 8.0, None),
               (3, 16.0, 0.3), (3, 8.0, 0.3), (5, 8.0, 0.3), (5, 8.0, 0.5), (7, 8.0, 0.2), (7, 8.0, 0.3),
               (7, 8.0, 0.5)]
 THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
-KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")
+KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
+MORE_KINDS = ("clean+pose3", "light+pose3")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
-POSE_NOISE = (0.2, 0.005)  # degrees of rotation, metres of translation per axis (one sigma)
+# degrees of rotation, metres of translation per axis (one sigma): a good SLAM / VIO system's
+# errors ("+pose") and three times those ("+pose3": a weaker one, or a headset's tracking)
+POSE_NOISE = {"+pose": (0.2, 0.005), "+pose3": (0.6, 0.015)}
 
 
-def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The pose with a small random error: rotation about a random axis, Gaussian per-axis translation."""
-    rvec = np.deg2rad(rng.normal(0.0, POSE_NOISE[0], 3))
+def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple[float, float]) -> np.ndarray:
+    """The pose with a small random error (`noise`: degrees, metres per axis, one sigma): rotation
+    about a random axis, Gaussian per-axis translation."""
+    rvec = np.deg2rad(rng.normal(0.0, noise[0], 3))
     delta = np.eye(4)
     delta[:3, :3] = cv2.Rodrigues(rvec)[0]
-    delta[:3, 3] = rng.normal(0.0, POSE_NOISE[1], 3)
+    delta[:3, 3] = rng.normal(0.0, noise[1], 3)
     return world_T_cam @ delta
 
 
@@ -69,9 +74,9 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor) -> list[dict]:
     for i in tqdm(range(n), desc=kind, unit="scene"):
         s = gen.sample(FIRST_SEED + i)
         meas_T = list(s.world_T_meas)
-        if kind.endswith("+pose"):
+        if "+" in kind:
             rng = np.random.default_rng(FIRST_SEED + i)
-            meas_T = [perturb_pose(T, rng) for T in meas_T]
+            meas_T = [perturb_pose(T, rng, POSE_NOISE[kind[kind.index("+"):]]) for T in meas_T]
         args = (s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, meas_T)
         ref_norm, cost = net.cost_volume(*args)
         prior = cv2.resize(net.infer(ref_norm, cost), (320, 256), interpolation=cv2.INTER_LINEAR)
@@ -96,10 +101,10 @@ def window_of(name: str) -> int:
     return int(name[1:].split("/")[0])
 
 
-def tiered_rules(rows: list[dict], fixed: list[str]) -> dict[str, dict[str, list[float]]]:
+def tiered_rules(rows: list[dict], fixed: list[str], kinds: tuple[str, ...]) -> dict[str, dict[str, list[float]]]:
     """Mean metrics per kind of every rule "A if residual < t1 [else B if residual < t2] else C" with
     windows narrowing tier by tier (the widest for the cleanest images)."""
-    by_kind = {kind: ([r for r in rows if r["kind"] == kind]) for kind in KINDS}
+    by_kind = {kind: ([r for r in rows if r["kind"] == kind]) for kind in kinds}
     residual = {k: np.array([r["residual"] for r in rs]) for k, rs in by_kind.items()}
     values = {k: {n: np.array([r[n] for r in rs]) for n in fixed} for k, rs in by_kind.items()}
     rules: list[tuple[list[tuple[float, str]], str]] = []
@@ -114,7 +119,7 @@ def tiered_rules(rows: list[dict], fixed: list[str]) -> dict[str, dict[str, list
     for tiers, last in rules:
         name = "".join(f"{c} if residual < {t:g} else " for t, c in tiers) + last
         entry = {}
-        for k in KINDS:
+        for k in kinds:
             chosen, left = np.zeros((len(residual[k]), 3)), np.ones(len(residual[k]), bool)
             for t, c in tiers:
                 take = left & (residual[k] < t)
@@ -131,53 +136,59 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--rows", type=Path, default=None,
-                        help="Per-scene metrics: read from this file if it exists (the rules only are redone), "
-                             "else written to it.")
+                        help="Per-scene metrics: read from this file where it has them (the rules only are "
+                             "redone), the missing kinds run and added to it.")
+    parser.add_argument("--kinds", default=",".join(KINDS),
+                        help=f"comma-separated kinds (default: the choice's six; more: {', '.join(MORE_KINDS)})")
     args = parser.parse_args()
+    kinds = tuple(args.kinds.split(","))
+    if unknown := set(kinds) - set(KINDS + MORE_KINDS):
+        parser.error(f"unknown kinds: {sorted(unknown)}")
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    if args.rows and args.rows.is_file():
-        rows = json.loads(args.rows.read_text())
-    else:
+    rows = json.loads(args.rows.read_text()) if args.rows and args.rows.is_file() else []
+    missing = [kind for kind in kinds if not any(r["kind"] == kind for r in rows)]
+    if missing:
         net = Predictor(method="network", threads=args.threads)
         sgm = Predictor(method="sgm", threads=args.threads)
-        rows = [r for kind in KINDS for r in scene_rows(kind, args.scenes, net, sgm)]
+        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm)]
         if args.rows:
             args.rows.write_text(json.dumps(rows))
     fixed = [candidate_name(*c) for c in CANDIDATES]
     table: dict[str, dict[str, list[float]]] = {}
     for name in ["network", "sgm", *fixed]:
         table[name] = {kind: np.mean([r[name] for r in rows if r["kind"] == kind], 0).tolist()
-                       for kind in KINDS}
-    table.update(tiered_rules(rows, fixed))
+                       for kind in kinds}
+    rows = [r for r in rows if r["kind"] in kinds]
+    table.update(tiered_rules(rows, fixed, kinds))
     net_row = table["network"]
 
     def allowed(entry: dict[str, list[float]]) -> bool:
         return all(entry[k][0] <= net_row[k][0] and entry[k][1] <= net_row[k][1] and entry[k][2] >= net_row[k][2]
-                   for k in KINDS)
+                   for k in kinds)
 
     def mean_cp(entry: dict[str, list[float]]) -> float:
-        return float(np.mean([entry[k][2] for k in KINDS]))
+        return float(np.mean([entry[k][2] for k in kinds]))
 
     ranked = sorted(table.items(), key=lambda kv: -mean_cp(kv[1]))
     width = max(len(name) for name, e in ranked[:200])
-    print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in KINDS) + "   mean C.P.")
+    print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in kinds) + "   mean C.P.")
     shown, listed = 0, set()
     for name, e in ranked:
         if name in ("network", "sgm", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
             shown += name not in ("network", "sgm") and name not in fixed
             listed.add(name)
             print(f"{name:{width}s} {'ok' if allowed(e) else '--':4s}  "
-                  + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in KINDS) + f"   {mean_cp(e):6.2f}")
+                  + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in kinds) + f"   {mean_cp(e):6.2f}")
     best = next((name for name, e in ranked if allowed(e) and name != "network"), "network")
     residuals = {kind: np.percentile([r["residual"] for r in rows if r["kind"] == kind], [5, 50, 95]).tolist()
-                 for kind in KINDS}
+                 for kind in kinds}
     print(f"chosen by the rule: {best}")
-    print("residual 5/50/95th percentiles: " + ", ".join(f"{k} {np.round(residuals[k], 3).tolist()}" for k in KINDS))
+    print("residual 5/50/95th percentiles: " + ", ".join(f"{k} {np.round(residuals[k], 3).tolist()}" for k in kinds))
     print(f"{len(rows)} scenes in {time.perf_counter() - t0:.0f} s")
     if args.json:
-        args.json.write_text(json.dumps({"first_seed": FIRST_SEED, "scenes_per_kind": args.scenes, "chosen": best,
+        args.json.write_text(json.dumps({"first_seed": FIRST_SEED, "scenes_per_kind": args.scenes, "kinds": list(kinds), "chosen": best,
                                          "residual_percentiles": residuals,
                                          "table": {n: e for n, e in table.items()
                                                    if n in ("network", "sgm", *fixed) or n in listed}}, indent=1))
