@@ -203,3 +203,22 @@ def test_a_scene_too_large_for_the_grid_is_refused(tmp_path):
     assert_one_line_error(result, "voxels of 0.0005, more than")  # the bounding box: before integrating
     doc = json.loads((out / "cameras.json").read_text())
     assert doc["units"] == "m"
+
+
+def test_predicts_single_frame_fuses_with_min_views_1(tmp_path):
+    from conftest import plane_scene, write_scene
+
+    files = write_scene(tmp_path / "in", plane_scene(2.0))
+    out = tmp_path / "out"
+    result = CliRunner().invoke(cli, ["predict", *map(str, files["images"]), "--poses", str(files["poses"]),
+                                      "--intrinsics", str(files["K"]), "--method", "planesweep", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    one = CliRunner().invoke(cli, ["fuse", str(out), "--voxel", "0.05", "--mesh", str(tmp_path / "m.ply")])
+    assert_one_line_error(one, "no surface seen by 2 frames", "--min-views 1")
+    assert not (tmp_path / "m.ply").exists()
+    ok = CliRunner().invoke(cli, ["fuse", str(out), "--voxel", "0.05", "--min-views", "1", "--images",
+                                  str(tmp_path / "in"), "--mesh", str(tmp_path / "m.ply")])
+    assert ok.exit_code == 0, ok.output
+    vertices, faces, _ = read_mesh_ply(tmp_path / "m.ply")
+    # the plane 2 m in front of the reference camera (at z = 0.05 in the world): most vertices on it
+    assert len(faces) > 50 and np.median(np.abs(vertices[:, 2] - 2.05)) < 0.05

@@ -39,7 +39,8 @@ def command(out_dir: Path, mesh_path: Path, voxel: float, trunc: float | None, m
     mesh = fuse_folder(out_dir, voxel_m=voxel, trunc_m=trunc, max_depth_m=max_depth, min_confidence=min_confidence,
                        images=images, device=str(resolve_device(device)), min_views=min_views)
     if len(mesh) == 0:
-        raise MvdepthError(f"{out_dir}: the fused depth maps hold no surface (try a larger --voxel or --max-depth)")
+        raise MvdepthError(f"{out_dir}: the fused depth maps hold no surface seen by {min_views} frames (try "
+                           "--min-views 1, e.g. for predict's single frame, or a larger --voxel or --max-depth)")
     write_mesh_ply(mesh_path, mesh)
     click.echo(f"fused into {len(mesh.vertices):,} vertices, {len(mesh):,} triangles in "
                f"{time.perf_counter() - t0:.1f} s -> {mesh_path}")
