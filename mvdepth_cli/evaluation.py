@@ -6,7 +6,8 @@ Folder matching, by a key made from each file name:
   explicit kind also plain `S.exr|npy` (and `S.png` for depth). Several files for one S (as
   `predict` writes `S.invdepth.exr` and `S.depth.png`): the first of that order is used.
 - ground truth: `S.depth.png|exr|npy`, else `S.png|exr|npy`; `*.color.*`, `*.preview.*`,
-  `*.error.*` and `*.invdepth.*` files are never ground truth.
+  `*.error.*`, `*.invdepth.*` and `*.confidence.*` files are never ground truth (previews,
+  error maps and confidence maps never predictions).
 - the key is S without a trailing `.color`, so 7-Scenes `frame-000000.depth.png` matches the
   prediction for its colour image, `frame-000000.color.invdepth.exr`.
 Files of either side without a partner are listed in the result; other files are ignored.
@@ -42,8 +43,8 @@ PRED_SUFFIXES = {
     "depth": (".depth.exr", ".depth.npy", ".depth.png", ".exr", ".npy", ".png"),
 }
 GT_SUFFIXES = (".depth.png", ".depth.exr", ".depth.npy", ".png", ".exr", ".npy")
-_NOT_GT = (".color.", ".preview.", ".error.", ".invdepth.")
-_NOT_PRED = (".preview.", ".error.")
+_NOT_GT = (".color.", ".preview.", ".error.", ".invdepth.", ".confidence.")
+_NOT_PRED = (".preview.", ".error.", ".confidence.")
 ASPECT_TOLERANCE = 0.01
 RESIZE_MODES = ("pred-to-gt", "gt-to-pred")
 

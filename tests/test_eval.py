@@ -81,6 +81,21 @@ def test_folder_matching_lists_unmatched(tmp_path: Path) -> None:
     assert summary["n_frames"] == 2 and summary["l1_rel"] == pytest.approx(0.0)
 
 
+def test_confidence_maps_are_neither_predictions_nor_ground_truth(tmp_path: Path) -> None:
+    from mvdepth_cli.confidence import write_confidence_png
+
+    pred, gt = tmp_path / "pred", tmp_path / "gt"
+    pred.mkdir(), gt.mkdir()
+    ones = np.ones((3, 3))
+    depth_io.write_depth_png(pred / "a.depth.png", 3 * ones)
+    write_confidence_png(pred / "a.confidence.png", ones)  # as predict writes beside it
+    _gt_png(gt / "a.png", ones)
+    write_confidence_png(gt / "a.confidence.png", ones)  # an output folder taken as ground truth
+    m = match_files(pred, gt, "depth")
+    assert [(k, p.name, g.name) for k, p, g in m.pairs] == [("a", "a.depth.png", "a.png")]
+    assert m.unmatched_pred == [] and m.unmatched_gt == []
+
+
 def test_seven_scenes_names_match(tmp_path: Path) -> None:
     pred, gt = tmp_path / "pred", tmp_path / "seq"
     pred.mkdir(), gt.mkdir()
