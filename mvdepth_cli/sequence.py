@@ -166,7 +166,7 @@ def _claim(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig,
     """Record what the folder's frame files will come from; the plan with the jobs whose files are
     complete (and were made by the same settings, model and inputs) reused."""
     same_as_before, why, n_removed = claim_folder(out, config.settings(), model, inputs_digest(seq),
-                                                  [seq.frames[i].name for i in plan.selected])
+                                                  [f.name for f in seq.frames])  # every frame's: also those another --every made
     if n_removed:
         say(f"{out}: {why} since its {n_removed} frame files were made: removed them, recomputing every frame")
     if config.resume and same_as_before:

@@ -23,12 +23,12 @@ from .atomic import StagedFile
 from .cameras_io import CameraRecord, camera_units, frame_timestamp, write_folder_cameras
 from .confidence import confidence_codes, masked_inverse_depth
 from .datasets import Sequence
-from .depth_io import PlyStream, inverse_to_depth, write_ply
+from .depth_io import PlyStream, inverse_to_depth, read_exr, write_ply
 from .errors import MvdepthError, file_error
 from .evaluation import align_pair
 from .geometry import baseline_m, view_angle_deg
 from .metrics import FRAME_KEYS, MAX_DEPTH_M, MIN_DEPTH_M, depth_metrics
-from .outputs import write_frame_outputs
+from .outputs import output_paths, write_frame_outputs
 from .pointcloud import POINTS_SUFFIX, frame_points, world_points
 from .sanity import SATURATED_FRACTION, saturated_fractions
 from .sequence_plan import FRAMES_CSV, WORLD_PLY, Job, SequenceConfig, SequencePlan, Skip
@@ -208,10 +208,18 @@ class FrameRecorder:
         return mean_of_rows(self.rows_nk[self.has_gt]) if self.has_gt.any() else None
 
     def cameras(self) -> list[CameraRecord]:
-        """The cameras of the frames recorded, in the units their depths are written in (translations
-        over `Sequence.depth_unit_m`), K at the size of their depth maps."""
-        unit, records = self.seq.depth_unit_m, []
-        for i, w, h in self._sizes:
+        """The cameras of the frames whose depth is in the folder, in frame order: those recorded, and
+        those an earlier run of the same settings, model and inputs made under another `every`
+        (`claim_folder` removes the frame files of any other run). Translations in the units the
+        depths are written in (over `Sequence.depth_unit_m`), K at the size of their depth maps."""
+        unit, records, sizes = self.seq.depth_unit_m, [], list(self._sizes)
+        recorded = {i for i, _, _ in sizes}
+        for i, f in enumerate(self.seq.frames):
+            exr = output_paths(self.out, f.name)[0]  # written last: a complete frame
+            if i not in recorded and exr.is_file():
+                h, w = read_exr(exr).shape
+                sizes.append((i, w, h))
+        for i, w, h in sorted(sizes):
             f = self.seq.frames[i]
             world_T_cam = np.array(f.world_T_cam, np.float64)
             world_T_cam[:3, 3] /= unit

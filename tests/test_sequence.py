@@ -235,7 +235,12 @@ def test_interrupted_run_resumes_to_identical_files(reference, hand_folder: Path
     assert not stopped.complete and not (out / "cameras.json").exists()
     again = run_sequence(hand_folder, out, method="planesweep", progress=False, every=6)
     assert again.n_resumed == 1 and again.n_predicted == 1
-    assert [c.stem for c in read_cameras(out)] == ["00006", "00012"]
+    assert [c.stem for c in read_cameras(out)] == ["00006", "00012"]  # the hybrid's frames were removed
+    # the cameras describe every frame whose depth is in the folder, also those another --every made
+    assert run_sequence(hand_folder, out, method="planesweep", progress=False, every=3).n_predicted == 2
+    assert run_sequence(hand_folder, out, method="planesweep", progress=False, every=6).n_resumed == 2
+    stems = sorted(p.name[:-len(".invdepth.exr")] for p in out.glob("*.invdepth.exr"))
+    assert [c.stem for c in read_cameras(out)] == stems == ["00003", "00006", "00009", "00012"]
     redo = invoke("sequence", hand_folder, "--out", out, "--weights", weights, "--no-resume")
     assert redo.exit_code == 0 and json.loads((out / "timing.json").read_text())["n_resumed"] == 0
 
