@@ -165,8 +165,9 @@ def _claim(out: Path, seq: Sequence, plan: SequencePlan, config: SequenceConfig,
            say: Callable[[str], None]) -> SequencePlan:
     """Record what the folder's frame files will come from; the plan with the jobs whose files are
     complete (and were made by the same settings, model and inputs) reused."""
+    # every frame's files, not only the selected ones': also those a run with another --every made
     same_as_before, why, n_removed = claim_folder(out, config.settings(), model, inputs_digest(seq),
-                                                  [f.name for f in seq.frames])  # every frame's: also those another --every made
+                                                  [f.name for f in seq.frames])
     if n_removed:
         say(f"{out}: {why} since its {n_removed} frame files were made: removed them, recomputing every frame")
     if config.resume and same_as_before:
