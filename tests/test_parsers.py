@@ -112,6 +112,17 @@ def test_rotation_far_off_says_by_how_much_and_the_tolerance(tmp_path: Path) -> 
         read_poses(p)
 
 
+def test_a_subnormal_entry_is_refused_without_a_numpy_warning(tmp_path: Path) -> None:
+    # found by test_fuzz_read_poses: LAPACK's determinant divides by the subnormal pivot 1.1e-319
+    import warnings
+
+    p = write(tmp_path, "1 0 0 0.5 0 1 0 0 0 0 1 0 0 0 0 1\n0 -1 0 0 11e-320 0 0 0 0 0 1 0 0 0 0 1\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with raises_at(p, 2, "not a rotation"):
+            read_poses(p)
+
+
 @pytest.mark.parametrize(
     "text, line, fragment",
     [

@@ -49,9 +49,12 @@ REORTHONORMALISE_BELOW = 1e-2  # rotations this close to orthonormal are rounded
 
 
 def rotation_deviation(R: np.ndarray) -> float:
-    """How far a 3x3 matrix is from a rotation: max over |R^T R - I| and |det R - 1|."""
+    """How far a 3x3 matrix is from a rotation: max over |R^T R - I| and |det R - 1| (inf where the
+    determinant is not finite)."""
     R = np.asarray(R, np.float64)
-    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+    with np.errstate(all="ignore"):  # LAPACK's LU divides by a subnormal pivot (an entry like 1e-319)
+        det = float(np.linalg.det(R))
+    return max(float(np.abs(R.T @ R - np.eye(3)).max()), abs(det - 1.0) if np.isfinite(det) else np.inf)
 
 
 def _matrix_pose(values: np.ndarray, path: str | Path, line: int | None) -> np.ndarray:
