@@ -130,6 +130,32 @@ def tiered_rules(rows: list[dict], fixed: list[str], kinds: tuple[str, ...]) -> 
     return out
 
 
+def rank_and_print(table: dict[str, dict[str, list[float]]], fixed: list[str],
+                   kinds: tuple[str, ...]) -> tuple[str, set[str]]:
+    """Prints the candidates best first (the fixed ones, the previous rule and the 15 best allowed);
+    -> (the choice of the rule, the names printed)."""
+    net_row = table["network"]
+
+    def allowed(entry: dict[str, list[float]]) -> bool:
+        return all(entry[k][0] <= net_row[k][0] and entry[k][1] <= net_row[k][1] and entry[k][2] >= net_row[k][2]
+                   for k in kinds)
+
+    def mean_cp(entry: dict[str, list[float]]) -> float:
+        return float(np.mean([entry[k][2] for k in kinds]))
+
+    ranked = sorted(table.items(), key=lambda kv: -mean_cp(kv[1]))
+    width = max(len(name) for name, e in ranked[:200])
+    print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in kinds) + "   mean C.P.")
+    shown, listed = 0, set()
+    for name, e in ranked:
+        if name in ("network", "sgm", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
+            shown += name not in ("network", "sgm") and name not in fixed
+            listed.add(name)
+            print(f"{name:{width}s} {'ok' if allowed(e) else '--':4s}  "
+                  + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in kinds) + f"   {mean_cp(e):6.2f}")
+    return next((name for name, e in ranked if allowed(e) and name != "network"), "network"), listed
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=60)
@@ -162,33 +188,15 @@ def main() -> None:
                        for kind in kinds}
     rows = [r for r in rows if r["kind"] in kinds]
     table.update(tiered_rules(rows, fixed, kinds))
-    net_row = table["network"]
-
-    def allowed(entry: dict[str, list[float]]) -> bool:
-        return all(entry[k][0] <= net_row[k][0] and entry[k][1] <= net_row[k][1] and entry[k][2] >= net_row[k][2]
-                   for k in kinds)
-
-    def mean_cp(entry: dict[str, list[float]]) -> float:
-        return float(np.mean([entry[k][2] for k in kinds]))
-
-    ranked = sorted(table.items(), key=lambda kv: -mean_cp(kv[1]))
-    width = max(len(name) for name, e in ranked[:200])
-    print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in kinds) + "   mean C.P.")
-    shown, listed = 0, set()
-    for name, e in ranked:
-        if name in ("network", "sgm", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
-            shown += name not in ("network", "sgm") and name not in fixed
-            listed.add(name)
-            print(f"{name:{width}s} {'ok' if allowed(e) else '--':4s}  "
-                  + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in kinds) + f"   {mean_cp(e):6.2f}")
-    best = next((name for name, e in ranked if allowed(e) and name != "network"), "network")
+    best, listed = rank_and_print(table, fixed, kinds)
     residuals = {kind: np.percentile([r["residual"] for r in rows if r["kind"] == kind], [5, 50, 95]).tolist()
                  for kind in kinds}
     print(f"chosen by the rule: {best}")
     print("residual 5/50/95th percentiles: " + ", ".join(f"{k} {np.round(residuals[k], 3).tolist()}" for k in kinds))
     print(f"{len(rows)} scenes in {time.perf_counter() - t0:.0f} s")
     if args.json:
-        args.json.write_text(json.dumps({"first_seed": FIRST_SEED, "scenes_per_kind": args.scenes, "kinds": list(kinds), "chosen": best,
+        args.json.write_text(json.dumps({"first_seed": FIRST_SEED, "scenes_per_kind": args.scenes, "kinds": list(kinds),
+                                         "chosen": best,
                                          "residual_percentiles": residuals,
                                          "table": {n: e for n, e in table.items()
                                                    if n in ("network", "sgm", *fixed) or n in listed}}, indent=1))
