@@ -28,7 +28,7 @@ import numpy as np
 from .atomic import write_text
 from .depth_io.files import read_file_bytes
 from .errors import MvdepthError, file_error, one_line
-from .geometry import is_rotation, rot_to_quat
+from .geometry import is_intrinsics, is_rigid, rot_to_quat
 
 CAMERAS_JSON, TRAJECTORY_TXT = "cameras.json", "trajectory.txt"
 VERSION = 1
@@ -127,10 +127,9 @@ def _check_record(f: CameraRecord, where: str) -> None:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
             raise MvdepthError(f"{where}: frame {f.stem}: {name} must be a whole number >= 1, got {value!r}")
     K, T = np.asarray(f.K), np.asarray(f.world_T_cam)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+    if not is_intrinsics(K):
         raise MvdepthError(f"{where}: frame {f.stem}: K must be a finite 3x3 matrix with positive focal lengths")
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rotation(T[:3, :3]) \
-            or not np.allclose(T[3], [0, 0, 0, 1]):
+    if not is_rigid(T):
         raise MvdepthError(f"{where}: frame {f.stem}: world_T_cam must be a finite 4x4 rigid transform "
                            "(rotation block, last row 0 0 0 1)")
 

@@ -56,6 +56,19 @@ def is_rotation(R: np.ndarray, tol: float = ROTATION_TOL) -> bool:
     return bool(np.abs(R.T @ R - np.eye(3)).max() < tol and abs(np.linalg.det(R) - 1.0) < tol)
 
 
+def is_intrinsics(K: np.ndarray) -> bool:
+    """True when K is a finite 3x3 matrix with positive focal lengths (px)."""
+    K = np.asarray(K)
+    return bool(K.shape == (3, 3) and np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0)
+
+
+def is_rigid(T: np.ndarray) -> bool:
+    """True when T is a finite 4x4 rigid transform: a rotation block and a last row 0 0 0 1."""
+    T = np.asarray(T)
+    return bool(T.shape == (4, 4) and np.all(np.isfinite(T)) and is_rotation(T[:3, :3])
+                and np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]))
+
+
 def pose_from_tq(t_xyz: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     """Translation (m) + quaternion -> 4x4 pose."""
     T = np.eye(4)

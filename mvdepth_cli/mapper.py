@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MvdepthError
-from .geometry import baseline_m, is_rotation
+from .geometry import baseline_m, is_intrinsics, is_rigid
 from .predictor import MIN_BASELINE_M, Predictor
 from .selection import MeasurementSelector
 from .sequence_plan import Skip, plan_frame
@@ -41,10 +41,9 @@ def _checked(rgb: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray, index: int
         T = np.array(world_T_cam, dtype=np.float64)
     except (TypeError, ValueError):
         raise MvdepthError(f"frame {index}: K and world_T_cam must be numeric arrays (3x3 and 4x4)") from None
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+    if not is_intrinsics(K):
         raise MvdepthError(f"frame {index}: K must be a finite 3x3 matrix with positive focal lengths")
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rotation(T[:3, :3]) \
-            or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+    if not is_rigid(T):
         raise MvdepthError(f"frame {index}: world_T_cam must be a finite 4x4 camera-to-world rigid transform "
                            "(metres, OpenCV axes)")
     return K, T

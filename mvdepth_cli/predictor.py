@@ -18,7 +18,7 @@ from .checkpoint import ModelSettings, load_model
 from .confidence import confidence_map
 from .cost_volume import cost_volume_fast, cost_volume_torch
 from .errors import MvdepthError, NoBaselineWarning
-from .geometry import baseline_m, inverse_depth_planes, is_rotation
+from .geometry import baseline_m, inverse_depth_planes, is_intrinsics, is_rotation
 from .hardware import PRECISIONS, resolve_precision
 from .inference import InferenceNetwork, optimize_for_inference
 from .methods import (DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, HYBRID_RULE, HYBRID_SIZE, METHODS, NETWORK_METHODS,
@@ -51,7 +51,7 @@ def _check_inputs(ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], Ks: list
             raise MvdepthError(f"image {i} must be an RGB uint8 H x W x 3 array, got "
                                f"{getattr(img, 'dtype', type(img))} {getattr(img, 'shape', '')}")
     for i, K in enumerate(Ks):
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        if not is_intrinsics(K):
             raise MvdepthError(f"intrinsics {i} must be a finite 3x3 matrix with positive focal lengths")
     for i, T in enumerate(poses):
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rotation(T[:3, :3]):

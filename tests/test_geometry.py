@@ -86,3 +86,17 @@ def test_scale_and_flip_intrinsics():
     K2 = g.scale_intrinsics(K, 0.5, 0.25)
     np.testing.assert_allclose(K2, g.make_K(250, 125, 160, 60))
     assert g.flip_intrinsics_horizontal(K, 640)[0, 2] == 319
+
+
+def test_intrinsics_and_rigid_transform_checks() -> None:
+    from mvdepth_cli.geometry import is_intrinsics, is_rigid
+
+    K = np.array([[500.0, 0, 160], [0, 500.0, 128], [0, 0, 1]])
+    assert is_intrinsics(K) and not is_intrinsics(K[:2]) and not is_intrinsics(np.diag([0.0, 500.0, 1.0]))
+    assert not is_intrinsics(np.where(np.eye(3) > 0, np.nan, K))
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    assert is_rigid(T) and not is_rigid(T[:3]) and not is_rigid(np.diag([2.0, 1.0, 1.0, 1.0]))
+    bad_row = T.copy()
+    bad_row[3, 0] = 0.5
+    assert not is_rigid(bad_row)
