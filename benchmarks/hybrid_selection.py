@@ -8,11 +8,12 @@ noise, blur, vignetting, exposure change, as in training), light (the same effec
 measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
 and 5 mm of translation per axis, one sigma; the images rendered from the true poses; `--kinds` may
 add clean+pose3 and light+pose3, three times those errors), then the
-refinement (`refine.hybrid_refine`) with every candidate (window, P2), and per
+refinement (`refine.hybrid_refine`) with every candidate (window, P1, P2, band), and per
 image the rules "candidate A where the residual of the network's cost volume
-(`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", windows narrowing
-from tier to tier. A candidate: window (planes either
-side of the network's estimate), P2 (x the cost spread) and band (the network's value kept where
+(`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", each tier
+more cautious than the one before (a narrower window, or the same with higher penalties). A
+candidate: window (planes either side of the network's estimate), P1 and P2 (x the cost spread)
+and band (the network's value kept where
 the refined one is more than band x it away; - = none). The rule of choice, fixed before:
 no worse than the network alone on any of L1-rel, L1-inv and C.P. on any kind, then the highest
 mean C.P. of the kinds. Prints the table (best first) and writes JSON.
@@ -38,10 +39,16 @@ from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.synthetic import SceneGenerator
 
 FIRST_SEED = 30_000_000
-CANDIDATES = [(0, 16.0, None), (2, 16.0, None), (3, 16.0, None), (5, 8.0, None), (7, 8.0, None), (2, 16.0, 0.3),
-              (3, 16.0, 0.3), (3, 8.0, 0.3), (5, 8.0, 0.3), (5, 8.0, 0.5), (7, 8.0, 0.2), (7, 8.0, 0.3),
-              (7, 8.0, 0.5)]
-THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+# (window, P1, P2, band); windows of at most +-7 planes: a wider one costs the clean image's frame
+# rate more than the speed budget allows (refinement time grows with the window's planes)
+CANDIDATES = [(0, 2.0, 16.0, None), (2, 2.0, 16.0, None), (3, 2.0, 16.0, None), (5, 2.0, 8.0, None),
+              (7, 2.0, 8.0, None), (2, 2.0, 16.0, 0.3), (3, 2.0, 16.0, 0.3), (3, 2.0, 8.0, 0.3), (5, 2.0, 8.0, 0.3),
+              (5, 2.0, 8.0, 0.5), (7, 2.0, 8.0, 0.2), (7, 2.0, 8.0, 0.3), (7, 2.0, 8.0, 0.5)]
+# `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
+# generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
+LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
+                 (7, 1.0, 4.0, 0.3), (5, 0.5, 2.0, 0.3), (5, 1.0, 4.0, 0.3)]
+THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
 MORE_KINDS = ("clean+pose3", "light+pose3")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
@@ -60,13 +67,14 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple
     return world_T_cam @ delta
 
 
-def candidate_name(window: int, p2: float, band: float | None) -> str:
-    return f"w{window}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}"
+def candidate_name(window: int, p1: float, p2: float, band: float | None) -> str:
+    return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}"
 KEYS = ("l1_rel", "l1_inv", "cp")
-PREVIOUS = "w7/P2=8/band=0.5 if residual < 0.35 else w0/P2=16/band=-"  # the rule of the previous release
+# the shipped rule (`methods.HYBRID_RULE`)
+PREVIOUS = "w7/P1=2/P2=8/band=0.5 if residual < 0.3 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 else w0/P1=2/P2=16/band=-"
 
 
-def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor) -> list[dict]:
+def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple]) -> list[dict]:
     """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
     gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"),
                          sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0)
@@ -89,31 +97,34 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor) -> list[dict]:
 
         row = {"kind": kind, "residual": residual, "network": metrics(prior),
                "sgm": metrics(sgm.predict(*args))}
-        for window, p2, band in CANDIDATES:
-            out = refine.hybrid_refine(imgs[0], imgs[1:], homs, sgm.inv_depths, prior, spread, window, 2.0, p2,
+        for window, p1, p2, band in candidates:
+            out = refine.hybrid_refine(imgs[0], imgs[1:], homs, sgm.inv_depths, prior, spread, window, p1, p2,
                                        band=band)
-            row[candidate_name(window, p2, band)] = metrics(out)
+            row[candidate_name(window, p1, p2, band)] = metrics(out)
         rows.append(row)
     return rows
 
 
-def window_of(name: str) -> int:
-    return int(name[1:].split("/")[0])
+def boldness(name: str) -> tuple[float, float, float]:
+    """(window, -P2, -P1) of a candidate's name: a rule's tiers go from the boldest (widest window,
+    lowest penalties) for the cleanest images to ever more cautious ones."""
+    window, p1, p2 = (float(part.split("=")[-1]) for part in name[1:].split("/")[:3])
+    return window, -p2, -p1
 
 
 def tiered_rules(rows: list[dict], fixed: list[str], kinds: tuple[str, ...]) -> dict[str, dict[str, list[float]]]:
     """Mean metrics per kind of every rule "A if residual < t1 [else B if residual < t2] else C" with
-    windows narrowing tier by tier (the widest for the cleanest images)."""
+    each tier more cautious than the last (`boldness`: the boldest for the cleanest images)."""
     by_kind = {kind: ([r for r in rows if r["kind"] == kind]) for kind in kinds}
     residual = {k: np.array([r["residual"] for r in rs]) for k, rs in by_kind.items()}
     values = {k: {n: np.array([r[n] for r in rs]) for n in fixed} for k, rs in by_kind.items()}
     rules: list[tuple[list[tuple[float, str]], str]] = []
     for wide, narrow in itertools.product(fixed, fixed):
-        if window_of(wide) <= window_of(narrow):
+        if boldness(wide) <= boldness(narrow):
             continue
         rules += [([(t, wide)], narrow) for t in THRESHOLDS]
         for mid in fixed:
-            if window_of(wide) > window_of(mid) > window_of(narrow):
+            if boldness(wide) > boldness(mid) > boldness(narrow):
                 rules += [([(t1, wide), (t2, mid)], narrow) for t1, t2 in itertools.combinations(THRESHOLDS, 2)]
     out = {}
     for tiers, last in rules:
@@ -166,7 +177,10 @@ def main() -> None:
                              "redone), the missing kinds run and added to it.")
     parser.add_argument("--kinds", default=",".join(KINDS),
                         help=f"comma-separated kinds (default: the choice's six; more: {', '.join(MORE_KINDS)})")
+    parser.add_argument("--low-penalties", action="store_true",
+                        help="also the candidates of lower P1 / P2 (`LOW_PENALTIES`; an experiment)")
     args = parser.parse_args()
+    candidates = CANDIDATES + (LOW_PENALTIES if args.low_penalties else [])
     kinds = tuple(args.kinds.split(","))
     if unknown := set(kinds) - set(KINDS + MORE_KINDS):
         parser.error(f"unknown kinds: {sorted(unknown)}")
@@ -178,10 +192,10 @@ def main() -> None:
     if missing:
         net = Predictor(method="network", threads=args.threads)
         sgm = Predictor(method="sgm", threads=args.threads)
-        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm)]
+        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates)]
         if args.rows:
             args.rows.write_text(json.dumps(rows))
-    fixed = [candidate_name(*c) for c in CANDIDATES]
+    fixed = [candidate_name(*c) for c in candidates]
     table: dict[str, dict[str, list[float]]] = {}
     for name in ["network", "sgm", *fixed]:
         table[name] = {kind: np.mean([r[name] for r in rows if r["kind"] == kind], 0).tolist()

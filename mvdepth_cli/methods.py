@@ -26,14 +26,15 @@ DEFAULT_METHOD = "hybrid"  # the most accurate on generated scenes, ordinary and
 @dataclass(frozen=True)
 class HybridTier:
     """One tier of the hybrid's rule: for images whose network cost volume has a residual below
-    `below` (`classical.hybrid_statistics`), refine within +-`window` planes with SGM penalty P2 =
-    `p2` x the cost spread, keeping the network's value where the refined one is more than `band` x
-    it away (None: no band). Window 0: the network's estimate as it is."""
+    `below` (`classical.hybrid_statistics`), refine within +-`window` planes with SGM penalties P1 =
+    `p1` and P2 = `p2` x the cost spread, keeping the network's value where the refined one is more
+    than `band` x it away (None: no band). Window 0: the network's estimate as it is."""
 
     below: float
     window: int
     p2: float
     band: float | None
+    p1: float = 2.0
 
 
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under): a wide window
@@ -88,15 +89,15 @@ class Network(DepthMethod):
 class Hybrid(Network):
     """The network's estimate, upsampled to `size` (W, H), refined there by semi-global matching over
     the cost volume of the +-window planes around it (`refine.hybrid_refine`; P1 = p1 s, P2 = p2 s,
-    s the spread of the network's cost volume). window / p2 / band "auto" (band) or None (window, p2):
-    chosen per image by `tier` from `HYBRID_RULE`; band: the network's value kept where the refined
-    one is more than band x it away (None: no band)."""
+    s the spread of the network's cost volume). window / p1 / p2 / band "auto" (band) or None (the
+    others): chosen per image by `tier` from `HYBRID_RULE`; band: the network's value kept where the
+    refined one is more than band x it away (None: no band)."""
 
     window: int | None = None
     p2: float | None = None
     size: tuple[int, int] = HYBRID_SIZE
     band: float | str | None = "auto"
-    p1: float = 2.0
+    p1: float | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
@@ -107,6 +108,8 @@ class Hybrid(Network):
             raise MvdepthError(f"hybrid window must be an integer >= 0, got {self.window}")
         if self.p2 is not None and not (np.isfinite(self.p2) and self.p2 >= 0):
             raise MvdepthError(f"hybrid P2 must be finite and >= 0, got {self.p2}")
+        if self.p1 is not None and not (np.isfinite(self.p1) and self.p1 >= 0):
+            raise MvdepthError(f"hybrid P1 must be finite and >= 0, got {self.p1}")
         if self.band != "auto" and self.band is not None and not (
                 not isinstance(self.band, str) and np.isfinite(self.band) and self.band >= 0):
             raise MvdepthError(f"hybrid band must be finite and >= 0, \"auto\" or None, got {self.band!r}")
@@ -115,15 +118,17 @@ class Hybrid(Network):
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
         self.window = None if self.window is None else int(self.window)
         self.p2 = None if self.p2 is None else float(self.p2)
+        self.p1 = None if self.p1 is None else float(self.p1)
         self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
     def tier(self, residual: float) -> HybridTier:
         """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
-        (`classical.hybrid_statistics`), with `window` / `p2` / `band`, where given, instead."""
+        (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band`, where given, instead."""
         rule = next(t for t in HYBRID_RULE if residual < t.below)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
-                          rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band)
+                          rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band,
+                          rule.p1 if self.p1 is None else self.p1)
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -146,16 +151,17 @@ class Hybrid(Network):
             return prior
         imgs, homs = predictor.views(rgbs, Ks, poses, w, h, "pixel")
         return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
-                                    self.p1, tier.p2, band=tier.band, threads=threads)
+                                    tier.p1, tier.p2, band=tier.band, threads=threads)
 
     def info(self) -> dict[str, Any]:
-        tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p2": t.p2,
-                  "band": t.band} for t in HYBRID_RULE]
+        tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
+                  "p2": t.p2, "band": t.band} for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
         return {"hybrid_window": "auto" if self.window is None else self.window,
                 "hybrid_p2": "auto" if self.p2 is None else self.p2,
-                "hybrid_rule": rule, "hybrid_size_px": list(self.size), "sgm_p1": self.p1}
+                "hybrid_rule": rule, "hybrid_size_px": list(self.size),
+                "sgm_p1": "auto" if self.p1 is None else self.p1}
 
 
 @dataclass

@@ -46,6 +46,11 @@ def test_hybrid_spanning_every_plane_equals_sgm_with_its_penalties(tiny_weights)
     _, full = sgm.cost_volume(*scene)
     expected = classical.winner_take_all(classical.sgm_aggregate(full, 2.0 * s, 32.0 * s, threads=1), PLANES)
     np.testing.assert_allclose(hybrid.predict(*scene), expected, rtol=1e-5, atol=1e-6)
+    # a P1 given (or a tier's) is the one the refinement uses
+    low = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
+                    hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5)
+    expected = classical.winner_take_all(classical.sgm_aggregate(full, 0.5 * s, 4.0 * s, threads=1), PLANES)
+    np.testing.assert_allclose(low.predict(*scene), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_hybrid_without_information_in_the_images_is_the_network(tiny_weights) -> None:
@@ -89,11 +94,15 @@ def test_the_rule_takes_the_first_tier_whose_residual_bound_the_image_is_under()
             assert auto.tier(np.nextafter(tier.below, 0.0)) == tier
         assert auto.choice(low) == (tier.window, tier.p2)
     # what is given wins over the rule; band None is no band, "auto" the tier's
-    fixed = Hybrid(window=3, p2=4.0, band=None).tier(0.0)
-    assert (fixed.window, fixed.p2, fixed.band) == (3, 4.0, None)
+    fixed = Hybrid(window=3, p2=4.0, band=None, p1=0.5).tier(0.0)
+    assert (fixed.window, fixed.p1, fixed.p2, fixed.band) == (3, 0.5, 4.0, None)
+    assert auto.tier(0.0).p1 == HYBRID_RULE[0].p1 and auto.info()["sgm_p1"] == "auto"
+    with pytest.raises(Exception, match="P1"):
+        Hybrid(p1=-1.0)
     assert Hybrid(band=0.2).tier(0.0).band == 0.2 and Hybrid(band="auto").tier(0.0).band == HYBRID_RULE[0].band
     info = auto.info()["hybrid_rule"]
     assert [t["window"] for t in info["tiers"]] == [t.window for t in HYBRID_RULE]
+    assert [t["p1"] for t in info["tiers"]] == [t.p1 for t in HYBRID_RULE]
     assert info["tiers"][-1]["below_residual"] is None
     with pytest.raises(Exception, match="band"):
         Hybrid(band="wide")
