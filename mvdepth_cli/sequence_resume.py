@@ -38,8 +38,10 @@ def frame_complete(out_dir: Path, stem: str, point_cloud: bool = False) -> bool:
 
 def inputs_digest(seq: Sequence) -> str:
     """A hash of what a sequence's frames are made from: every frame's name, image file (name, size,
-    modification time), pose and K. Another image, a corrected pose file or other intrinsics change it."""
+    modification time), pose, K and lens distortion (the undistortion's model and maps, where the
+    camera has one). Another image, a corrected pose file or other intrinsics change it."""
     h = hashlib.sha256()
+    lens: dict[int, bytes] = {}  # one hash per camera: frames share their camera's Undistortion
     for f in seq.frames:
         try:
             st = f.image_path.stat()
@@ -49,6 +51,12 @@ def inputs_digest(seq: Sequence) -> str:
         h.update(f"{f.name}\0{f.image_path.name}\0{stamp}\0".encode())
         h.update(np.ascontiguousarray(f.world_T_cam, np.float64).tobytes())
         h.update(np.ascontiguousarray(f.K, np.float64).tobytes())
+        if f.undistort is not None:  # pinhole frames hash as before, so their earlier runs still resume
+            u = f.undistort
+            if id(u) not in lens:
+                lens[id(u)] = hashlib.sha256(u.model.encode() + np.ascontiguousarray(u.map_x).tobytes()
+                                             + np.ascontiguousarray(u.map_y).tobytes()).digest()
+            h.update(lens[id(u)])
     return h.hexdigest()[:32]
 
 

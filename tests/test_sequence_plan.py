@@ -62,3 +62,24 @@ def test_config_checks_its_ranges() -> None:
                 dict(pose_convention="blender")):
         with pytest.raises(MvdepthError):
             SequenceConfig(**bad).check()
+
+
+def test_inputs_digest_changes_with_the_lens_distortion_and_not_for_pinhole_frames(tmp_path) -> None:
+    from mvdepth_cli.datasets.base import Frame, Sequence
+    from mvdepth_cli.geometry import make_K
+    from mvdepth_cli.sequence_resume import inputs_digest
+    from mvdepth_cli.undistort import opencv_undistortion
+
+    K = make_K(50.0, 50.0, 16.0, 12.0)
+    image = tmp_path / "a.png"
+    image.write_bytes(b"x")
+
+    def digest(distortion: list[float] | None) -> str:
+        lens = None if distortion is None else opencv_undistortion(K, np.array(distortion), (32, 24))
+        frames = [Frame("a", image, None, np.eye(4), K.copy(), undistort=lens)]
+        return inputs_digest(Sequence("s", "folder", tmp_path, frames))
+
+    pinhole = digest(None)
+    assert digest(None) == pinhole  # stable
+    assert len({pinhole, digest([0.1, 0.0, 0.0, 0.0]), digest([0.2, 0.0, 0.0, 0.0])}) == 3
+    assert digest([0.1, 0.0, 0.0, 0.0]) == digest([0.1, 0.0, 0.0, 0.0])
