@@ -344,3 +344,17 @@ def test_one_folder_without_recursive_writes_straight_into_out(dataset: Path, we
     assert result.exit_code == 0, result.output
     assert (out / "frames.csv").is_file() and not (out / "sequences.csv").exists()
     assert not math.isnan(json.loads((out / "summary.json").read_text())["metrics"]["l1_rel"])
+
+
+def test_one_folder_under_several_ranks_runs_on_rank_0_only(dataset: Path, weights: Path, tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "one"
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    result = invoke("sequence", dataset / "alpha", "--out", out, *options(weights))
+    assert result.exit_code == 0, result.output
+    assert "rank 1 of 2" in result.output and "run by rank 0" in result.output and not out.exists()
+    monkeypatch.setenv("RANK", "0")
+    result = invoke("sequence", dataset / "alpha", "--out", out, *options(weights))
+    assert result.exit_code == 0, result.output
+    assert (out / "frames.csv").is_file()

@@ -91,6 +91,13 @@ def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: s
 
         run = functools.partial(run_many, folders, recursive, say)
     else:
+        from ..sequences import launch_info
+
+        launch = launch_info()
+        if launch.rank > 0:  # torchrun / srun with one folder: rank 0 runs it, the others would only wait
+            click.echo(f"rank {launch.rank} of {launch.world_size} ({launch.source}): one sequence, run by rank 0; "
+                       "nothing to do here")
+            return
         run = functools.partial(run_sequence, folders[0], log=say, wrap_sink=live_sink(rerun))
     result = run(out_dir, format=layout, intrinsics=intrinsics, weights=weights, method=method,
                  min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
