@@ -71,7 +71,7 @@ def candidate_name(window: int, p1: float, p2: float, band: float | None) -> str
     return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}"
 KEYS = ("l1_rel", "l1_inv", "cp")
 # the shipped rule (`methods.HYBRID_RULE`)
-PREVIOUS = "w7/P1=2/P2=8/band=0.5 if residual < 0.3 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 else w0/P1=2/P2=16/band=-"
+PREVIOUS = "w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 else w0/P1=2/P2=16/band=-"
 
 
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple]) -> list[dict]:

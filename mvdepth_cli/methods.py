@@ -40,7 +40,7 @@ class HybridTier:
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under): a wide window
 # where the images match exactly, a narrower one with a tighter band where they match less well,
 # none elsewhere; chosen on generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py)
-HYBRID_RULE = (HybridTier(0.3, 7, 8.0, 0.5), HybridTier(0.5, 5, 8.0, 0.3), HybridTier(float("inf"), 0, 16.0, None))
+HYBRID_RULE = (HybridTier(0.25, 7, 8.0, 0.5), HybridTier(0.5, 5, 8.0, 0.3), HybridTier(float("inf"), 0, 16.0, None))
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
 HYBRID_NOISY = (HYBRID_RULE[-1].window, HYBRID_RULE[-1].p2)  # and of the noisiest: the network alone
 HYBRID_SIZE = (320, 256)  # (W, H) at which the hybrid refines: SGM's and the accuracy protocol's resolution
