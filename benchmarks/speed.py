@@ -121,7 +121,7 @@ def cost_volume_section(args: argparse.Namespace, scene: dict, res: dict) -> Non
         with native.using(False):
             res["cost_volume_opencv_ms"] = cost_volume_ms(scene, args.device, args.reps, args.warmup)
         print(f"  OpenCV warps (the fallback): {res['cost_volume_opencv_ms']:.1f} ms "
-              f"({res['cost_volume_opencv_ms'] / res['cost_volume_ms']:.2f}x the kernel's time)")
+              f"({res['cost_volume_opencv_ms'] / res['cost_volume_kernel_ms']:.2f}x the kernel's time)")
 
 
 def default_weights(tmp: Path, res: dict) -> tuple[Path | None, Path, Path]:
