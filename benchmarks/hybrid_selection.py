@@ -13,8 +13,8 @@ image the rules "candidate A where the residual of the network's cost volume
 (`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", each tier
 more cautious than the one before (a narrower window, or the same with higher penalties). A
 candidate: window (planes either side of the network's estimate), P1 and P2 (x the cost spread)
-and band (the network's value kept where
-the refined one is more than band x it away; - = none). The rule of choice, fixed before:
+and band (the network's value kept where the refined one is more than band x it away; - = none).
+The rule of choice, fixed before:
 no worse than the network alone on any of L1-rel, L1-inv and C.P. on any kind, then the highest
 mean C.P. of the kinds. Prints the table (best first) and writes JSON.
 
@@ -188,14 +188,18 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     rows = json.loads(args.rows.read_text()) if args.rows and args.rows.is_file() else []
-    missing = [kind for kind in kinds if not any(r["kind"] == kind for r in rows)]
+    fixed = [candidate_name(*c) for c in candidates]
+    # a kind is run again where it is absent or its rows lack a candidate (--rows of a run without
+    # --low-penalties, read with it)
+    missing = [kind for kind in kinds
+               if not any(r["kind"] == kind and all(n in r for n in fixed) for r in rows)]
+    rows = [r for r in rows if r["kind"] not in missing]
     if missing:
         net = Predictor(method="network", threads=args.threads)
         sgm = Predictor(method="sgm", threads=args.threads)
         rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates)]
         if args.rows:
             args.rows.write_text(json.dumps(rows))
-    fixed = [candidate_name(*c) for c in candidates]
     table: dict[str, dict[str, list[float]]] = {}
     for name in ["network", "sgm", *fixed]:
         table[name] = {kind: np.mean([r[name] for r in rows if r["kind"] == kind], 0).tolist()
