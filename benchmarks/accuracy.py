@@ -8,7 +8,8 @@ ordinary one (sensor noise, blur, vignetting, exposure changes as in training) a
 (the same scenes and cameras rendered without any of them: where SGM is at its best).
 
 Rows: every method over the same cost volume (the default model alone, the hybrid, planesweep,
-SGM; the network in fp32, `--methods network-bf16,hybrid-bf16` for bf16), the authors' checkpoint
+SGM; the network in fp32, `--methods network-bf16,hybrid-bf16` for bf16; `sgm-contrast`: SGM over
+the volume of contrast-normalised images, the hybrid's cost), the authors' checkpoint
 if --authors is given, and the per-frame median-depth oracle for orientation. Columns: the paper's
 metrics, the usual ones, and C.P. away from depth edges (more than 3 px from a ground-truth
 inverse-depth step of over 5 %).
@@ -108,8 +109,9 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
     ap.add_argument("--weights", type=Path, default=None, help="network weights (default: the shipped model)")
     ap.add_argument("--authors", type=Path, default=None, help="the authors' opensource_model.pth.tar, if you have it")
-    ap.add_argument("--methods", default="network,hybrid,planesweep,sgm,gt-median",
-                    help="comma-separated; add network-bf16 / hybrid-bf16 (slow where bf16 is emulated)")
+    ap.add_argument("--methods", default="network,hybrid,planesweep,sgm,sgm-contrast,gt-median",
+                    help="comma-separated; add network-bf16 / hybrid-bf16 (slow where bf16 is emulated), "
+                         "sgm-contrast (SGM over contrast-normalised images)")
     ap.add_argument("--scenes", type=int, default=200, help="generated scenes per generated benchmark (0: none)")
     ap.add_argument("--only", default="", help="comma-separated data set names (prefixes) to run")
     ap.add_argument("--threads", type=int, default=2)
@@ -127,11 +129,12 @@ def main() -> int:
 
     def predictor(method: str) -> Predictor:
         if method not in predictors:
-            base, _, prec = method.partition("-")
+            base, _, variant = method.partition("-")
             weights = args.authors if method == "authors" else args.weights
+            cost = {"sgm_cost": "contrast"} if method == "sgm-contrast" else {}
             predictors[method] = Predictor(weights=weights if base in ("network", "hybrid", "authors") else None,
                                            method="network" if base == "authors" else base,
-                                           precision=prec or "fp32")
+                                           precision="fp32" if cost or not variant else variant, **cost)
         return predictors[method]
 
     for name, data in datasets(args.data, args.scenes):

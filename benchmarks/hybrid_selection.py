@@ -7,7 +7,8 @@ noise, blur, vignetting, exposure change, as in training), light (the same effec
 `SceneGenerator(sensor=0.2)`) and clean renderings, each also with the
 measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
 and 5 mm of translation per axis, one sigma; the images rendered from the true poses; `--kinds` may
-add clean+pose3 and light+pose3, three times those errors), then the
+add clean+pose3 and light+pose3, three times those errors, and ordinary-1, clean-1, light-1, one
+measurement frame instead of two: what is occluded in it has no view), then the
 refinement (`refine.hybrid_refine`) with every candidate (window, P1, P2, band), and per
 image the rules "candidate A where the residual of the network's cost volume
 (`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", each tier
@@ -33,7 +34,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvdepth_cli import classical, refine
+from mvdepth_cli import classical, contrast, refine
+from mvdepth_cli.methods import CONTRAST_SPREAD
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.synthetic import SceneGenerator
@@ -44,13 +46,22 @@ FIRST_SEED = 30_000_000
 CANDIDATES = [(0, 2.0, 16.0, None), (2, 2.0, 16.0, None), (3, 2.0, 16.0, None), (5, 2.0, 8.0, None),
               (7, 2.0, 8.0, None), (2, 2.0, 16.0, 0.3), (3, 2.0, 16.0, 0.3), (3, 2.0, 8.0, 0.3), (5, 2.0, 8.0, 0.3),
               (5, 2.0, 8.0, 0.5), (7, 2.0, 8.0, 0.2), (7, 2.0, 8.0, 0.3), (7, 2.0, 8.0, 0.5)]
+# `--contrast` adds these, matching locally contrast-normalised images (`contrast.local_contrast`;
+# penalties x 1, their unit of contrast)
+CONTRAST = [(7, 2.0, 8.0, 0.5, "contrast"), (7, 2.0, 8.0, 0.3, "contrast"), (7, 2.0, 8.0, None, "contrast"),
+            (7, 1.0, 4.0, 0.5, "contrast"), (7, 1.0, 4.0, None, "contrast"), (7, 0.5, 2.0, 0.5, "contrast"),
+            (7, 2.0, 16.0, 0.5, "contrast"), (5, 2.0, 8.0, 0.3, "contrast"), (5, 2.0, 8.0, 0.5, "contrast"),
+            (5, 1.0, 4.0, 0.5, "contrast"), (3, 2.0, 8.0, 0.3, "contrast"), (3, 2.0, 16.0, 0.3, "contrast")]
+# `--wide` adds these: wider windows over contrast (slower than the speed budget allows: for the record)
+WIDE = [(10, 2.0, 8.0, None, "contrast"), (10, 2.0, 8.0, 0.5, "contrast"), (15, 2.0, 8.0, None, "contrast")]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
                  (7, 1.0, 4.0, 0.3), (5, 0.5, 2.0, 0.3), (5, 1.0, 4.0, 0.3)]
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
-MORE_KINDS = ("clean+pose3", "light+pose3")  # --kinds may add them
+ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (occlusions one side has no view of)
+MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
 # degrees of rotation, metres of translation per axis (one sigma): a good SLAM / VIO system's
 # errors ("+pose") and three times those ("+pose3": a weaker one, or a headset's tracking)
@@ -67,16 +78,19 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple
     return world_T_cam @ delta
 
 
-def candidate_name(window: int, p1: float, p2: float, band: float | None) -> str:
-    return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}"
+def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad") -> str:
+    return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}" + \
+        ("" if cost == "ad" else f"/{cost}")
 KEYS = ("l1_rel", "l1_inv", "cp")
 # the shipped rule (`methods.HYBRID_RULE`)
 PREVIOUS = "w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 else w0/P1=2/P2=16/band=-"
 
 
-def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple]) -> list[dict]:
+def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple],
+               sgm_contrast: Predictor | None = None) -> list[dict]:
     """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
-    gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"),
+    n_meas = 1 if kind.endswith(ONE_FRAME) else 2
+    gen = SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
                          sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0)
     rows = []
     for i in tqdm(range(n), desc=kind, unit="scene"):
@@ -89,7 +103,8 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
         ref_norm, cost = net.cost_volume(*args)
         prior = cv2.resize(net.infer(ref_norm, cost), (320, 256), interpolation=cv2.INTER_LINEAR)
         spread, residual = classical.hybrid_statistics(np.ascontiguousarray(cost))
-        imgs, homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * 3, [s.world_T_ref, *meas_T], 320, 256, "pixel")
+        imgs, homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * (1 + len(meas_T)), [s.world_T_ref, *meas_T], 320,
+                               256, "pixel")
 
         def metrics(inv: np.ndarray) -> list[float]:
             m = depth_metrics(1.0 / inv, s.depth_m)
@@ -97,10 +112,15 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
 
         row = {"kind": kind, "residual": residual, "network": metrics(prior),
                "sgm": metrics(sgm.predict(*args))}
-        for window, p1, p2, band in candidates:
-            out = refine.hybrid_refine(imgs[0], imgs[1:], homs, sgm.inv_depths, prior, spread, window, p1, p2,
-                                       band=band)
-            row[candidate_name(window, p1, p2, band)] = metrics(out)
+        if any(c[-1] == "contrast" and c[0] > 7 for c in candidates):  # --wide: SGM over every plane
+            row["sgm-contrast"] = metrics(sgm_contrast.predict(*args))
+        contrast_imgs = [contrast.local_contrast(img) for img in imgs]
+        for window, p1, p2, band, *cost in candidates:
+            ad = not cost or cost[0] == "ad"
+            out = refine.hybrid_refine(*((imgs[0], imgs[1:]) if ad else (contrast_imgs[0], contrast_imgs[1:])),
+                                       homs, sgm.inv_depths, prior, spread if ad else CONTRAST_SPREAD, window, p1,
+                                       p2, band=band)
+            row[candidate_name(window, p1, p2, band, *cost)] = metrics(out)
         rows.append(row)
     return rows
 
@@ -159,12 +179,13 @@ def rank_and_print(table: dict[str, dict[str, list[float]]], fixed: list[str],
     print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in kinds) + "   mean C.P.")
     shown, listed = 0, set()
     for name, e in ranked:
-        if name in ("network", "sgm", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
-            shown += name not in ("network", "sgm") and name not in fixed
+        if name in ("network", "sgm", "sgm-contrast", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
+            shown += name not in ("network", "sgm", "sgm-contrast") and name not in fixed
             listed.add(name)
             print(f"{name:{width}s} {'ok' if allowed(e) else '--':4s}  "
                   + "   ".join(f"{e[k][0]:.4f} {e[k][1]:.4f} {e[k][2]:5.1f}" for k in kinds) + f"   {mean_cp(e):6.2f}")
-    return next((name for name, e in ranked if allowed(e) and name != "network"), "network"), listed
+    return next((name for name, e in ranked if allowed(e) and name not in ("network", "sgm-contrast")),
+                "network"), listed
 
 
 def main() -> None:
@@ -179,8 +200,13 @@ def main() -> None:
                         help=f"comma-separated kinds (default: the choice's six; more: {', '.join(MORE_KINDS)})")
     parser.add_argument("--low-penalties", action="store_true",
                         help="also the candidates of lower P1 / P2 (`LOW_PENALTIES`; an experiment)")
+    parser.add_argument("--wide", action="store_true",
+                        help="also wider windows over contrast and SGM over the whole contrast volume (`WIDE`)")
+    parser.add_argument("--contrast", action="store_true",
+                        help="also the candidates matching contrast-normalised images (`CONTRAST`)")
     args = parser.parse_args()
-    candidates = CANDIDATES + (LOW_PENALTIES if args.low_penalties else [])
+    candidates = CANDIDATES + (LOW_PENALTIES if args.low_penalties else []) + (CONTRAST if args.contrast else []) \
+        + (WIDE if args.wide else [])
     kinds = tuple(args.kinds.split(","))
     if unknown := set(kinds) - set(KINDS + MORE_KINDS):
         parser.error(f"unknown kinds: {sorted(unknown)}")
@@ -197,11 +223,13 @@ def main() -> None:
     if missing:
         net = Predictor(method="network", threads=args.threads)
         sgm = Predictor(method="sgm", threads=args.threads)
-        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates)]
+        sgm_contrast = Predictor(method="sgm", sgm_cost="contrast", threads=args.threads)
+        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates, sgm_contrast)]
         if args.rows:
             args.rows.write_text(json.dumps(rows))
     table: dict[str, dict[str, list[float]]] = {}
-    for name in ["network", "sgm", *fixed]:
+    extra = ["sgm-contrast"] if rows and all("sgm-contrast" in r for r in rows) else []
+    for name in ["network", "sgm", *extra, *fixed]:
         table[name] = {kind: np.mean([r[name] for r in rows if r["kind"] == kind], 0).tolist()
                        for kind in kinds}
     rows = [r for r in rows if r["kind"] in kinds]
@@ -217,7 +245,8 @@ def main() -> None:
                                          "chosen": best,
                                          "residual_percentiles": residuals,
                                          "table": {n: e for n, e in table.items()
-                                                   if n in ("network", "sgm", *fixed) or n in listed}}, indent=1))
+                                                   if n in ("network", "sgm", *extra, *fixed) or n in listed}},
+                                        indent=1))
 
 
 if __name__ == "__main__":

@@ -30,7 +30,8 @@ from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
 from mvdepth_cli.flops import EXCLUDED
 from mvdepth_cli.hardware import cpu_bf16, resolve_precision
 from mvdepth_cli.model import MVDepthNet
-from mvdepth_cli.predictor import DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, Predictor
+from mvdepth_cli.methods import HybridTier
+from mvdepth_cli.predictor import DEFAULT_METHOD, HYBRID_RULE, Predictor
 # speed_parts.py and speed_tool.py, beside this script
 from speed_parts import H, N_PLANES, W, bench_model, camera, cost_volume_ms, gemm_gflops, textured, view
 from speed_tool import rss_section, sequence_section, sgm_section
@@ -140,6 +141,10 @@ def default_weights(tmp: Path, res: dict) -> tuple[Path | None, Path, Path]:
     return default_w, before_w, full_w
 
 
+# the tier the rule shipped before 2026-12-21 gave clean images: +-7 planes of the network's own costs
+PREVIOUS_CLEAN_TIER = HybridTier(0.25, 7, 8.0, 0.5, cost="ad")
+
+
 def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions: list[str], gemm: dict,
                    res: dict) -> tuple[dict[str, Predictor], Path]:
     """The table of models x methods x precisions; the default predictors (by precision) and the full
@@ -151,15 +156,17 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
           f"{'refine ms':>9s} {'predict ms':>10s} {'FPS':>6s} {'bound ms':>9s} {'x bound':>8s}")
     res["models"], predictors = [], {}
     jobs = [("default", default_w, p, False, m, None) for p in precisions for m in ("hybrid", "network")]
-    jobs += [("default", default_w, p, False, "hybrid", w) for p in precisions
-             for w in (HYBRID_CLEAN[0], HYBRID_NOISY[0])]
+    # every tier of the rule forced (the scene is clean: the rule gives it the first), and the
+    # previous rule's tier for clean images (refinement over the network's own costs)
+    jobs += [("default", default_w, p, False, "hybrid", t) for p in precisions
+             for t in dict.fromkeys((*HYBRID_RULE, PREVIOUS_CLEAN_TIER))]
     jobs += [("before", before_w, p, False, "network", None) for p in precisions]
     jobs += [("full", full_w, p, False, "network", None) for p in precisions]
     jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []
-    for name, weights, precision, compiled, method, window in jobs:
-        row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method, window)
+    for name, weights, precision, compiled, method, tier in jobs:
+        row, p = bench_model(name, weights, precision, scene, args, gemm, compiled, method, tier)
         res["models"].append(row)
-        if name == "default" and method == DEFAULT_METHOD and window is None and not compiled:
+        if name == "default" and method == DEFAULT_METHOD and tier is None and not compiled:
             predictors[precision] = p
         del p
         print(f"{name + ('*' if compiled else ''):8s} {row['method']:10s} {row['net_size']:7s} {precision:5s} "
@@ -167,7 +174,7 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
               f"{row['refine_ms']:9.1f} {row['predict_ms']:10.1f} {row['fps']:6.1f} {row['flop_bound_ms']:9.1f} {row['x_flop_bound']:8.2f}")
     print(f"  input 320x256, resized to each model's net size; predict ms = Predictor.predict end to end; "
           f"cost ms = its resize + normalise + cost volume; net ms = the network; refine ms = the hybrid's "
-          f"refinement at 320x256 (windowed cost volume + SGM; hybrid+-N: that window forced); "
+          f"refinement at 320x256 (windowed cost volume + SGM; hybrid[wN/cost]: that tier forced); "
           f"FLOPs = 2 x conv MACs counted from the layer shapes (not counted: {EXCLUDED})"
           + ("; * = torch.compile" if args.compile else ""))
     return predictors, full_w
@@ -196,11 +203,15 @@ def targets_section(res: dict) -> None:
     # the default's slowest case: its wide window (clean images), in the precision of its best figure
     slowest = min((r for r in res["models"] if r["model"] == "default" and r["method"].startswith("hybrid")
                    and r["precision"] == best_default["precision"] and not r["compiled"]), key=lambda r: r["fps"])
+    previous = next((r for r in res["models"] if r["model"] == "default" and not r["compiled"]
+                     and r["method"] == f"hybrid[w{PREVIOUS_CLEAN_TIER.window}/{PREVIOUS_CLEAN_TIER.cost}]"
+                     and r["precision"] == best_default["precision"]), None)
     res["targets"] = {
         "cost_volume_le_20ms": res["cost_volume_ms"] <= 20.0,
         "default_ge_25fps": best_default["fps"] >= 25.0,
         "default_not_slower_than_before": best_default["fps"] >= before["fps"],
         "default_wide_window_not_slower_than_before": slowest["fps"] >= before["fps"],
+        "default_not_slower_than_previous_rule": previous is None or best_default["fps"] >= previous["fps"],
         "full_low_precision_within_1.5x_bound": full_low["x_flop_bound"] <= 1.5,
         "sequence_within_10pct": all(s["ratio"] >= 0.9 for s in res["sequence"]),
         "sgm_le_100ms": res["sgm_ms"] <= 100.0,
@@ -210,7 +221,9 @@ def targets_section(res: dict) -> None:
           f"{best_default['fps']:.1f} FPS ({best_default['precision']}, >= 25; the previous default's network "
           f"{before['fps']:.1f} FPS in this run: {best_default['fps'] / before['fps']:.2f}x; the default's slowest case, "
           f"{slowest['method']}, {slowest['fps']:.1f} FPS: {slowest['fps'] / before['fps']:.2f}x), full {full_low['precision']} {full_low['x_flop_bound']:.2f} x bound "
-          f"(<= 1.5), sequence {min(s['ratio'] for s in res['sequence']):.2f} x predict (>= 0.9)")
+          f"(<= 1.5), sequence {min(s['ratio'] for s in res['sequence']):.2f} x predict (>= 0.9)"
+          + ("" if previous is None else f"; the previous rule's clean tier {previous['fps']:.1f} FPS: "
+             f"the default {best_default['fps'] / previous['fps']:.2f}x of it"))
     print(f"load avg at start {res['load_avg_start'][0]:.2f}, at end {res['load_avg_end'][0]:.2f}")
 
 

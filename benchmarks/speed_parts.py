@@ -19,7 +19,8 @@ from mvdepth_cli.cost_volume import cost_volume_fast, cost_volume_torch, normali
 from mvdepth_cli.flops import count_flops
 from mvdepth_cli.geometry import inverse_depth_planes, make_K, plane_homographies, pose_from_tq, relative_pose
 from mvdepth_cli.model import MVDepthNet
-from mvdepth_cli.predictor import HYBRID_CLEAN, HYBRID_NOISY, Predictor
+from mvdepth_cli.methods import HybridTier
+from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.sequence_stream import FrameWorkers
 
 W, H, N_PLANES = 320, 256, 64
@@ -118,16 +119,20 @@ def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
     return median_ms(lambda: cost_volume_torch(ref_t, meas_t, homs_t), reps, warmup, device)
 
 
+def tier_label(tier: HybridTier) -> str:
+    """A tier's refinement in a word: w<window>/<cost>."""
+    return f"w{tier.window}/{tier.cost}"
+
+
 def bench_model(name: str, weights: Path | None, precision: str, scene: dict, args: argparse.Namespace,
                 gemm: dict, compile: bool = False, method: str = "network",
-                hybrid_window: int | None = None) -> tuple[dict, Predictor]:
+                tier: HybridTier | None = None) -> tuple[dict, Predictor]:
     """Median cost-volume / network / refine / end-to-end times of `Predictor.predict`, FLOPs and FLOP
-    bound (of the network only). hybrid_window: the hybrid with that window for every image (and its
-    rule's P2 for it) instead of the window its rule picks for this scene."""
-    p2 = None if hybrid_window is None else {HYBRID_CLEAN[0]: HYBRID_CLEAN[1], HYBRID_NOISY[0]: HYBRID_NOISY[1]}.get(
-        hybrid_window)
-    p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method,
-                  hybrid_window=hybrid_window, hybrid_p2=p2)
+    bound (of the network only). tier: the hybrid with that tier's window, penalties, band and cost
+    for every image instead of the tier its rule picks for this scene."""
+    forced = {} if tier is None else dict(hybrid_window=tier.window, hybrid_p2=tier.p2, hybrid_band=tier.band,
+                                          sgm_p1=tier.p1, hybrid_cost=tier.cost)
+    p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method, **forced)
     call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
     t_first = time.perf_counter()
     call()
@@ -148,8 +153,8 @@ def bench_model(name: str, weights: Path | None, precision: str, scene: dict, ar
     bound_ms = flops / (gemm[p.precision]["best"] * 1e9) * 1e3
     if method == "hybrid":
         ref_norm, cost = p.cost_volume(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
-        window = p.hybrid_choice(hybrid_statistics(np.ascontiguousarray(cost))[1])[0]
-        method = f"hybrid{'' if hybrid_window is None else '+-' + str(window)}"
+        chosen = p.depth_method.tier(hybrid_statistics(np.ascontiguousarray(cost))[1])
+        method = f"hybrid{'' if tier is None else '[' + tier_label(chosen) + ']'}"
     row = {"model": name, "method": method, "cost_rank": s.cost_rank, "precision_asked": precision,
            "precision_reason": p.precision_reason, "width": s.width, "net_size": f"{w}x{h}", "precision": p.precision, "compiled": compile,
            "fused_layers": p.n_fused,

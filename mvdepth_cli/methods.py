@@ -28,21 +28,29 @@ class HybridTier:
     """One tier of the hybrid's rule: for images whose network cost volume has a residual below
     `below` (`classical.hybrid_statistics`), refine within +-`window` planes with SGM penalties P1 =
     `p1` and P2 = `p2` x the cost spread, keeping the network's value where the refined one is more
-    than `band` x it away (None: no band). Window 0: the network's estimate as it is."""
+    than `band` x it away (None: no band). Window 0: the network's estimate as it is. `cost`: what
+    the refinement matches (`HYBRID_COSTS`): "ad", the network's absolute differences of the
+    normalised images (spread: that of the network's volume), or "contrast", the absolute
+    differences of locally contrast-normalised images (`contrast.local_contrast`; spread 1, their
+    unit of contrast)."""
 
     below: float
     window: int
     p2: float
     band: float | None
     p1: float = 2.0
+    cost: str = "ad"
 
 
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under): a wide window
 # where the images match exactly, a narrower one with a tighter band where they match less well,
 # none elsewhere; chosen on generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py)
-HYBRID_RULE = (HybridTier(0.25, 7, 8.0, 0.5), HybridTier(0.5, 5, 8.0, 0.3), HybridTier(float("inf"), 0, 16.0, None))
+HYBRID_RULE = (HybridTier(0.3, 7, 8.0, None, cost="contrast"), HybridTier(0.5, 7, 16.0, 0.5, cost="contrast"),
+               HybridTier(float("inf"), 5, 8.0, 0.5, cost="contrast"))
+HYBRID_COSTS = ("ad", "contrast")
+CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
-HYBRID_NOISY = (HYBRID_RULE[-1].window, HYBRID_RULE[-1].p2)  # and of the noisiest: the network alone
+HYBRID_NOISY = (HYBRID_RULE[-1].window, HYBRID_RULE[-1].p2)  # and of the noisiest
 HYBRID_SIZE = (320, 256)  # (W, H) at which the hybrid refines: SGM's and the accuracy protocol's resolution
 
 
@@ -62,6 +70,11 @@ class DepthMethod:
               threads: int | None) -> np.ndarray:
         """Inverse depth (H, W) float32 (1/m) at the network size from the normalised reference and its volume."""
         raise NotImplementedError
+
+    def matched_images(self, imgs_hw3: list[np.ndarray]) -> list[np.ndarray]:
+        """The images (normalised, reference first) whose absolute differences make this method's
+        cost volume: as they are, unless the method matches something else."""
+        return imgs_hw3
 
     def refine(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
                prior_inv_hw: np.ndarray, cost_dhw: np.ndarray | torch.Tensor, threads: int | None) -> np.ndarray:
@@ -91,17 +104,19 @@ class Hybrid(Network):
     the cost volume of the +-window planes around it (`refine.hybrid_refine`; P1 = p1 s, P2 = p2 s,
     s the spread of the network's cost volume). window / p1 / p2 / band "auto" (band) or None (the
     others): chosen per image by `tier` from `HYBRID_RULE`; band: the network's value kept where the
-    refined one is more than band x it away (None: no band)."""
+    refined one is more than band x it away (None: no band); cost: what the refinement matches
+    (`HybridTier.cost`; None: the tier's)."""
 
     window: int | None = None
     p2: float | None = None
     size: tuple[int, int] = HYBRID_SIZE
     band: float | str | None = "auto"
     p1: float | None = None
+    cost: str | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
-                                         "hybrid_band": "band", "sgm_p1": "p1"}
+                                         "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost"}
 
     def __post_init__(self) -> None:
         if self.window is not None and (int(self.window) != self.window or self.window < 0):
@@ -113,6 +128,8 @@ class Hybrid(Network):
         if self.band != "auto" and self.band is not None and not (
                 not isinstance(self.band, str) and np.isfinite(self.band) and self.band >= 0):
             raise MvdepthError(f"hybrid band must be finite and >= 0, \"auto\" or None, got {self.band!r}")
+        if self.cost is not None and self.cost not in HYBRID_COSTS:
+            raise MvdepthError(f"hybrid cost must be one of {', '.join(HYBRID_COSTS)}, got {self.cost!r}")
         size = (int(self.size[0]), int(self.size[1]))
         if min(size) < 1:
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
@@ -124,11 +141,11 @@ class Hybrid(Network):
 
     def tier(self, residual: float) -> HybridTier:
         """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
-        (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band`, where given, instead."""
+        (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band` / `cost`, where given, instead."""
         rule = next(t for t in HYBRID_RULE if residual < t.below)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
                           rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band,
-                          rule.p1 if self.p1 is None else self.p1)
+                          rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost)
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -138,8 +155,9 @@ class Hybrid(Network):
     def refine(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
                prior_inv_hw: np.ndarray, cost_dhw: np.ndarray | torch.Tensor, threads: int | None) -> np.ndarray:
         """-> inverse depth (1/m) at `size`: the prior (any size, resized bilinearly) refined there by
-        `refine.hybrid_refine`, its penalties scaled by the spread of `cost_dhw` (the network's volume)."""
-        from . import classical, refine  # noqa: PLC0415
+        `refine.hybrid_refine` over the tier's cost, its penalties scaled by the spread of `cost_dhw`
+        (the network's volume; "ad") or by 1 ("contrast": the images' unit of local contrast)."""
+        from . import classical, contrast, refine  # noqa: PLC0415
 
         w, h = self.size
         spread, residual = classical.hybrid_statistics(_numpy_cost(cost_dhw))
@@ -150,18 +168,21 @@ class Hybrid(Network):
         if tier.window == 0:  # no window: the prior as it is
             return prior
         imgs, homs = predictor.views(rgbs, Ks, poses, w, h, "pixel")
+        if tier.cost == "contrast":
+            imgs, spread = [contrast.local_contrast(img) for img in imgs], CONTRAST_SPREAD
         return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
                                     tier.p1, tier.p2, band=tier.band, threads=threads)
 
     def info(self) -> dict[str, Any]:
         tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
-                  "p2": t.p2, "band": t.band} for t in HYBRID_RULE]
+                  "p2": t.p2, "band": t.band, "cost": t.cost} for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
         return {"hybrid_window": "auto" if self.window is None else self.window,
                 "hybrid_p2": "auto" if self.p2 is None else self.p2,
                 "hybrid_rule": rule, "hybrid_size_px": list(self.size),
-                "sgm_p1": "auto" if self.p1 is None else self.p1}
+                "sgm_p1": "auto" if self.p1 is None else self.p1,
+                "hybrid_cost": "auto" if self.cost is None else self.cost}
 
 
 @dataclass
@@ -185,12 +206,24 @@ class PlaneSweep(DepthMethod):
 
 @dataclass
 class SGM(DepthMethod):
-    """Semi-global matching over the plane labels (`classical.sgm_inverse_depth`; P1 = p1 s, P2 = p2 s)."""
+    """Semi-global matching over the plane labels (`classical.sgm_inverse_depth`; P1 = p1 s, P2 = p2 s,
+    s the volume's cost spread). cost: "ad", the network's volume (absolute differences of the
+    images), or "contrast", that of locally contrast-normalised images (`contrast.local_contrast`)."""
 
     p1: float = 2.0
     p2: float = 64.0
+    cost: str = "ad"
     name: ClassVar[str] = "sgm"
-    options: ClassVar[dict[str, str]] = {"sgm_p1": "p1", "sgm_p2": "p2"}
+    options: ClassVar[dict[str, str]] = {"sgm_p1": "p1", "sgm_p2": "p2", "sgm_cost": "cost"}
+
+    def __post_init__(self) -> None:
+        if self.cost not in HYBRID_COSTS:
+            raise MvdepthError(f"sgm cost must be one of {', '.join(HYBRID_COSTS)}, got {self.cost!r}")
+
+    def matched_images(self, imgs_hw3: list[np.ndarray]) -> list[np.ndarray]:
+        from . import contrast  # noqa: PLC0415
+
+        return imgs_hw3 if self.cost == "ad" else [contrast.local_contrast(img) for img in imgs_hw3]
 
     def infer(self, predictor: Predictor, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,
               threads: int | None) -> np.ndarray:
@@ -200,7 +233,7 @@ class SGM(DepthMethod):
                                            threads=threads).astype(np.float32)
 
     def info(self) -> dict[str, Any]:
-        return {"sgm_p1": self.p1, "sgm_p2": self.p2}
+        return {"sgm_p1": self.p1, "sgm_p2": self.p2, "sgm_cost": self.cost}
 
 
 _CLASSES: dict[str, type[DepthMethod]] = {cls.name: cls for cls in (Network, Hybrid, PlaneSweep, SGM)}
@@ -209,7 +242,7 @@ OPTIONS = frozenset(kw for cls in _CLASSES.values() for kw in cls.options)
 
 def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     """The method object for a name (with its `Predictor` keywords: hybrid_window, hybrid_p2,
-    hybrid_size, hybrid_band, sgm_p1, sgm_p2, box), or `method` itself when it is one. Every option
+    hybrid_size, hybrid_band, hybrid_cost, sgm_p1, sgm_p2, sgm_cost, box), or `method` itself when it is one. Every option
     is checked, also those of other methods (which are otherwise unused)."""
     if isinstance(method, DepthMethod):
         if options:
@@ -223,3 +256,19 @@ def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     built = {name: cls(**{field: options[kw] for kw, field in cls.options.items() if kw in options})
              for name, cls in _CLASSES.items()}
     return built[method]
+
+
+def cost_options(method: str, cost: str | None) -> dict[str, str]:
+    """The `Predictor` keyword that sets what `method` matches (`--cost`): hybrid_cost for the
+    hybrid, sgm_cost for SGM; none for None (the method's own). Other methods match nothing of
+    their own choosing: a one-line error."""
+    if cost is None:
+        return {}
+    if cost not in HYBRID_COSTS:
+        raise MvdepthError(f"cost must be one of {', '.join(HYBRID_COSTS)}, got {cost!r}")
+    if method == "hybrid":
+        return {"hybrid_cost": cost}
+    if method == "sgm":
+        return {"sgm_cost": cost}
+    raise MvdepthError(f"--cost applies to the hybrid and sgm methods, not to {method}")
+

@@ -68,7 +68,8 @@ class Predictor:
     matching over the planes), or a `methods.DepthMethod` object; the classical methods need no
     weights. method_options, with a name: the method's settings, hybrid_window / hybrid_p2 (None:
     chosen per image by `hybrid_choice`), hybrid_size (W, H), hybrid_band ("auto": the rule's, None:
-    no band), sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, box (see
+    no band), hybrid_cost ("ad" | "contrast"; None: the rule's), sgm_p1 (also the hybrid's P1; for it
+    None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it
     natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one chosen and
@@ -136,6 +137,8 @@ class Predictor:
                           "unobservable and the result is a guess", NoBaselineWarning, stacklevel=3)
         w, h = self.net_width, self.net_height
         imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, self.settings.sampling)
+        if not self.depth_method.uses_network:
+            imgs = self.depth_method.matched_images(imgs)
         if self.device.type == "cuda":
             to_t = lambda a: torch.from_numpy(a).to(self.device).permute(2, 0, 1)  # noqa: E731
             cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],

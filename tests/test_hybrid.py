@@ -39,7 +39,7 @@ def test_hybrid_is_a_predictor_method_and_deterministic(tiny_weights) -> None:
 def test_hybrid_spanning_every_plane_equals_sgm_with_its_penalties(tiny_weights) -> None:
     scene = plane_scene(2.0, height=64, width=96)
     hybrid = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-                       hybrid_window=63, hybrid_p2=32.0, hybrid_band=None)
+                       hybrid_window=63, hybrid_p2=32.0, hybrid_band=None, hybrid_cost="ad")
     ref_norm, cost = hybrid.cost_volume(*scene)
     s = classical.hybrid_spread(np.ascontiguousarray(cost))
     sgm = Predictor(method="sgm", net_size=(96, 64), threads=1)
@@ -48,9 +48,43 @@ def test_hybrid_spanning_every_plane_equals_sgm_with_its_penalties(tiny_weights)
     np.testing.assert_allclose(hybrid.predict(*scene), expected, rtol=1e-5, atol=1e-6)
     # a P1 given (or a tier's) is the one the refinement uses
     low = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-                    hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5)
+                    hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5, hybrid_cost="ad")
     expected = classical.winner_take_all(classical.sgm_aggregate(full, 0.5 * s, 4.0 * s, threads=1), PLANES)
     np.testing.assert_allclose(low.predict(*scene), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_hybrid_over_contrast_spanning_every_plane_is_sgm_over_the_contrast_images(tiny_weights) -> None:
+    # the "contrast" cost: the same volume over locally contrast-normalised images, penalties x 1
+    from mvdepth_cli.contrast import local_contrast
+    from mvdepth_cli.cost_volume import cost_volume_fast
+
+    ref, meas, K, world_T_ref, poses = scene = plane_scene(2.0, height=64, width=96)
+    hybrid = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
+                       hybrid_window=63, hybrid_p2=16.0, hybrid_band=None, sgm_p1=1.0, hybrid_cost="contrast")
+    imgs, homs = hybrid.views([ref, *meas], [K] * 3, [world_T_ref, *poses], 96, 64, "pixel")
+    normed = [local_contrast(img) for img in imgs]
+    full = cost_volume_fast(normed[0], normed[1:], homs, threads=1)
+    expected = classical.winner_take_all(classical.sgm_aggregate(full, 1.0, 16.0, threads=1), PLANES)
+    np.testing.assert_allclose(hybrid.predict(*scene), expected, rtol=1e-5, atol=1e-6)
+    assert hybrid.hybrid_info()["hybrid_cost"] == "contrast"
+    # the gain and offset of an exposure change do not move it (the floor scales with the gain)
+    assert not np.allclose(expected, classical.winner_take_all(
+        classical.sgm_aggregate(cost_volume_fast(imgs[0], imgs[1:], homs, threads=1), 1.0, 16.0, threads=1), PLANES))
+
+
+def test_hybrid_cost_is_checked_and_recorded() -> None:
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import HYBRID_COSTS, HYBRID_RULE, Hybrid
+
+    assert all(t.cost in HYBRID_COSTS for t in HYBRID_RULE)
+    with pytest.raises(MvdepthError, match="hybrid cost"):
+        Hybrid(cost="census")
+    with pytest.raises(MvdepthError, match="hybrid cost"):
+        Predictor(method="hybrid", hybrid_cost="sad")
+    assert Hybrid(cost="ad").tier(0.0).cost == "ad" and Hybrid().tier(0.0).cost == HYBRID_RULE[0].cost
+    info = Hybrid().info()
+    assert info["hybrid_cost"] == "auto" and [t["cost"] for t in info["hybrid_rule"]["tiers"]] == \
+        [t.cost for t in HYBRID_RULE]
 
 
 def test_hybrid_without_information_in_the_images_is_the_network(tiny_weights) -> None:
@@ -84,8 +118,10 @@ def test_the_rule_takes_the_first_tier_whose_residual_bound_the_image_is_under()
     from mvdepth_cli.methods import HYBRID_RULE, Hybrid
 
     bounds = [t.below for t in HYBRID_RULE]
-    assert bounds == sorted(bounds) and bounds[-1] == float("inf") and HYBRID_RULE[-1].window == 0
-    assert [t.window for t in HYBRID_RULE] == sorted((t.window for t in HYBRID_RULE), reverse=True)
+    assert bounds == sorted(bounds) and bounds[-1] == float("inf")
+    # each tier at most as bold as the one before: a narrower window, or the same with higher penalties
+    boldness = [(t.window, -t.p2, -t.p1) for t in HYBRID_RULE]
+    assert boldness == sorted(boldness, reverse=True)
     auto = Hybrid()
     for i, tier in enumerate(HYBRID_RULE):
         low = 0.0 if i == 0 else HYBRID_RULE[i - 1].below
@@ -106,3 +142,20 @@ def test_the_rule_takes_the_first_tier_whose_residual_bound_the_image_is_under()
     assert info["tiers"][-1]["below_residual"] is None
     with pytest.raises(Exception, match="band"):
         Hybrid(band="wide")
+
+
+def test_sgm_over_contrast_is_sgm_over_the_volume_of_contrast_normalised_images() -> None:
+    from mvdepth_cli.contrast import local_contrast
+    from mvdepth_cli.cost_volume import cost_volume_fast
+    from mvdepth_cli.errors import MvdepthError
+
+    ref, meas, K, world_T_ref, poses = scene = plane_scene(2.0, height=64, width=96)
+    sgm = Predictor(method="sgm", net_size=(96, 64), threads=1, sgm_cost="contrast")
+    imgs, homs = sgm.views([ref, *meas], [K] * 3, [world_T_ref, *poses], 96, 64, sgm.settings.sampling)
+    full = cost_volume_fast(local_contrast(imgs[0]), [local_contrast(m) for m in imgs[1:]], homs, threads=1)
+    np.testing.assert_allclose(sgm.predict(*scene), classical.sgm_inverse_depth(full, PLANES, threads=1),
+                               rtol=1e-5, atol=1e-6)
+    assert sgm.depth_method.info()["sgm_cost"] == "contrast"
+    assert Predictor(method="sgm", net_size=(96, 64)).depth_method.info()["sgm_cost"] == "ad"
+    with pytest.raises(MvdepthError, match="sgm cost"):
+        Predictor(method="sgm", sgm_cost="census")

@@ -35,6 +35,6 @@ def test_a_method_object_predicts_as_its_name_and_options() -> None:
     scene = plane_scene(1.5, height=64, width=96, baseline_m=0.15)
     by_name = Predictor(method="sgm", net_size=(96, 64), sgm_p1=1.0, sgm_p2=20.0, threads=1)
     by_object = Predictor(method=SGM(p1=1.0, p2=20.0), net_size=(96, 64), threads=1)
-    assert by_object.method == "sgm" and by_object.method_info() == {"sgm_p1": 1.0, "sgm_p2": 20.0}
+    assert by_object.method == "sgm" and by_object.method_info() == {"sgm_p1": 1.0, "sgm_p2": 20.0, "sgm_cost": "ad"}
     assert np.array_equal(by_name.predict(*scene), by_object.predict(*scene))
     assert Predictor(method="planesweep").method_info() == {"box": 5}

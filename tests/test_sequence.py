@@ -579,3 +579,17 @@ def test_quaternions_written_w_first_are_caught_by_the_images(tmp_path, order) -
     assert result.exit_code == 0, result.output
     warned = "match far better with the quaternions read as qw qx qy qz" in result.output
     assert warned == (order == "wxyz"), result.output
+
+
+def test_cost_sets_what_sgm_matches_and_is_refused_where_it_means_nothing(hand_folder: Path, tmp_path: Path) -> None:
+    ad, contrast = tmp_path / "ad", tmp_path / "contrast"
+    assert invoke("sequence", hand_folder, "--out", ad, "--method", "sgm", "--quiet").exit_code == 0
+    result = invoke("sequence", hand_folder, "--out", contrast, "--method", "sgm", "--cost", "contrast", "--quiet")
+    assert result.exit_code == 0, result.output
+    summaries = [json.loads((d / "summary.json").read_text()) for d in (ad, contrast)]
+    assert [s["model"]["sgm_cost"] for s in summaries] == ["ad", "contrast"]
+    name = f"{NAMES[5]}.invdepth.exr"
+    assert (ad / name).read_bytes() != (contrast / name).read_bytes()
+    assert_one_line_error(invoke("sequence", hand_folder, "--out", tmp_path / "bad", "--method", "planesweep",
+                                 "--cost", "contrast"), "--cost applies to the hybrid and sgm")
+    assert not (tmp_path / "bad" / "summary.json").exists()

@@ -1,0 +1,47 @@
+"""Local contrast normalisation (`contrast.local_contrast`): closed forms (a flat image is 0, a gain
+and an offset change nothing once the floor scales with the gain, a step edge is odd about it) and
+bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mvdepth_cli.contrast import local_contrast
+
+
+def test_a_flat_image_is_zero_and_shapes_are_kept() -> None:
+    flat = np.full((20, 30, 3), 0.7, np.float32)
+    out = local_contrast(flat)
+    assert out.shape == (20, 30, 3) and out.dtype == np.float32
+    np.testing.assert_allclose(out, 0.0, atol=1e-5)
+    assert local_contrast(flat[..., 0]).shape == (20, 30)
+
+
+def test_gain_and_offset_change_nothing_when_the_floor_scales_with_the_gain() -> None:
+    img = np.random.default_rng(3).uniform(0.0, 1.0, (40, 48, 3)).astype(np.float32)
+    base = local_contrast(img, sigma_px=2.0, floor=0.01)
+    np.testing.assert_allclose(local_contrast(3.0 * img - 5.0, sigma_px=2.0, floor=0.03), base, atol=1e-4)
+    # textured input comes out with about unit local standard deviation, whatever its own contrast
+    assert 0.8 < float(local_contrast(0.05 * img, sigma_px=2.0, floor=1e-4).std()) < 1.05
+
+
+def test_a_step_edge_is_odd_about_the_step_and_zero_far_from_it() -> None:
+    img = np.zeros((16, 64), np.float32)
+    img[:, 32:] = 1.0
+    out = local_contrast(img, sigma_px=2.0, floor=0.01)
+    np.testing.assert_allclose(out[:, 31], -out[:, 32], atol=1e-4)
+    assert out[0, 31] < -0.5 and out[0, 32] > 0.5
+    np.testing.assert_allclose(out[:, :16], 0.0, atol=1e-4)
+    np.testing.assert_allclose(out[:, 48:], 0.0, atol=1e-4)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [({"sigma_px": 0.0}, "sigma"), ({"sigma_px": np.nan}, "sigma"),
+                                               ({"floor": 0.0}, "floor"), ({"floor": np.inf}, "floor")])
+def test_bad_settings_are_refused(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        local_contrast(np.zeros((8, 8, 3), np.float32), **kwargs)
+
+
+def test_a_bad_shape_is_refused() -> None:
+    with pytest.raises(ValueError, match="image"):
+        local_contrast(np.zeros((2, 3, 4, 5), np.float32))
