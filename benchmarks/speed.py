@@ -33,7 +33,7 @@ from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.methods import HybridTier
 from mvdepth_cli.predictor import DEFAULT_METHOD, HYBRID_RULE, Predictor
 # speed_parts.py and speed_tool.py, beside this script
-from speed_parts import H, N_PLANES, W, bench_model, camera, cost_volume_ms, gemm_gflops, textured, view
+from speed_parts import H, N_PLANES, W, bench_model, camera, cost_volume_ms, gemm_gflops, textured, tier_label, view
 from speed_tool import rss_section, sequence_section, sgm_section
 
 
@@ -141,7 +141,7 @@ def default_weights(tmp: Path, res: dict) -> tuple[Path | None, Path, Path]:
     return default_w, before_w, full_w
 
 
-# the tier the rule shipped before 2026-12-21 gave clean images: +-7 planes of the network's own costs
+# the tier the rule shipped before the contrast cost (earlier on 2026-12-20) gave clean images: +-7 planes of the network's own costs
 PREVIOUS_CLEAN_TIER = HybridTier(0.25, 7, 8.0, 0.5, cost="ad")
 
 
@@ -204,7 +204,7 @@ def targets_section(res: dict) -> None:
     slowest = min((r for r in res["models"] if r["model"] == "default" and r["method"].startswith("hybrid")
                    and r["precision"] == best_default["precision"] and not r["compiled"]), key=lambda r: r["fps"])
     previous = next((r for r in res["models"] if r["model"] == "default" and not r["compiled"]
-                     and r["method"] == f"hybrid[w{PREVIOUS_CLEAN_TIER.window}/{PREVIOUS_CLEAN_TIER.cost}]"
+                     and r["method"] == f"hybrid[{tier_label(PREVIOUS_CLEAN_TIER)}]"
                      and r["precision"] == best_default["precision"]), None)
     res["targets"] = {
         "cost_volume_le_20ms": res["cost_volume_ms"] <= 20.0,

@@ -120,8 +120,8 @@ def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
 
 
 def tier_label(tier: HybridTier) -> str:
-    """A tier's refinement in a word: w<window>/<cost>."""
-    return f"w{tier.window}/{tier.cost}"
+    """A tier's refinement in a word: w<window>/P2=<p2>/band=<band>/<cost>."""
+    return f"w{tier.window}/P2={tier.p2:g}/band={'-' if tier.band is None else f'{tier.band:g}'}/{tier.cost}"
 
 
 def bench_model(name: str, weights: Path | None, precision: str, scene: dict, args: argparse.Namespace,
