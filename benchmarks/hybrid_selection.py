@@ -54,6 +54,9 @@ CONTRAST = [(7, 2.0, 8.0, 0.5, "contrast"), (7, 2.0, 8.0, 0.3, "contrast"), (7, 
             (5, 1.0, 4.0, 0.5, "contrast"), (3, 2.0, 8.0, 0.3, "contrast"), (3, 2.0, 16.0, 0.3, "contrast")]
 # `--wide` adds these: wider windows over contrast (slower than the speed budget allows: for the record)
 WIDE = [(10, 2.0, 8.0, None, "contrast"), (10, 2.0, 8.0, 0.5, "contrast"), (15, 2.0, 8.0, None, "contrast")]
+# `--coarse` adds these: +-c planes at 160x128 first, then +-w at 320x256 (the sixth entry: c)
+COARSE = [(3, 2.0, 8.0, None, "contrast", 15), (3, 2.0, 8.0, 0.5, "contrast", 15), (5, 2.0, 8.0, None, "contrast", 15),
+          (5, 2.0, 8.0, 0.5, "contrast", 15), (3, 2.0, 16.0, 0.5, "contrast", 15), (3, 2.0, 8.0, 0.5, "contrast", 10)]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
@@ -78,12 +81,15 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple
     return world_T_cam @ delta
 
 
-def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad") -> str:
+def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0) -> str:
     return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}" + \
-        ("" if cost == "ad" else f"/{cost}")
+        ("" if cost == "ad" else f"/{cost}") + (f"/coarse={coarse}" if coarse else "")
 KEYS = ("l1_rel", "l1_inv", "cp")
-# the shipped rule (`methods.HYBRID_RULE`)
-PREVIOUS = "w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 else w0/P1=2/P2=16/band=-"
+# the rules shipped before (printed whatever their rank): over the network's costs, then over contrast
+PREVIOUS = ("w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 "
+            "else w0/P1=2/P2=16/band=-",
+            "w7/P1=2/P2=8/band=-/contrast if residual < 0.3 else w7/P1=2/P2=16/band=0.5/contrast if residual < 0.5 "
+            "else w5/P1=2/P2=8/band=0.5/contrast")
 
 
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple],
@@ -115,12 +121,21 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
         if any(c[-1] == "contrast" and c[0] > 7 for c in candidates):  # --wide: SGM over every plane
             row["sgm-contrast"] = metrics(sgm_contrast.predict(*args))
         contrast_imgs = [contrast.local_contrast(img) for img in imgs]
-        for window, p1, p2, band, *cost in candidates:
-            ad = not cost or cost[0] == "ad"
-            out = refine.hybrid_refine(*((imgs[0], imgs[1:]) if ad else (contrast_imgs[0], contrast_imgs[1:])),
-                                       homs, sgm.inv_depths, prior, spread if ad else CONTRAST_SPREAD, window, p1,
-                                       p2, band=band)
-            row[candidate_name(window, p1, p2, band, *cost)] = metrics(out)
+        small, small_homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * (1 + len(meas_T)), [s.world_T_ref, *meas_T],
+                                      160, 128, "pixel")
+        small = [contrast.local_contrast(img) for img in small]
+        for window, p1, p2, band, *more in candidates:
+            cost, coarse = (more + ["ad", 0][len(more):])[:2]
+            ad = cost == "ad"
+            if coarse:
+                out = refine.hybrid_refine_coarse_to_fine(
+                    (contrast_imgs[0], contrast_imgs[1:], homs), (small[0], small[1:], small_homs), sgm.inv_depths,
+                    prior, CONTRAST_SPREAD, coarse, window, p1, p2, band=band)
+            else:
+                out = refine.hybrid_refine(*((imgs[0], imgs[1:]) if ad else (contrast_imgs[0], contrast_imgs[1:])),
+                                           homs, sgm.inv_depths, prior, spread if ad else CONTRAST_SPREAD, window, p1,
+                                           p2, band=band)
+            row[candidate_name(window, p1, p2, band, cost, coarse)] = metrics(out)
         rows.append(row)
     return rows
 
@@ -129,7 +144,8 @@ def boldness(name: str) -> tuple[float, float, float]:
     """(window, -P2, -P1) of a candidate's name: a rule's tiers go from the boldest (widest window,
     lowest penalties) for the cleanest images to ever more cautious ones."""
     window, p1, p2 = (float(part.split("=")[-1]) for part in name[1:].split("/")[:3])
-    return window, -p2, -p1
+    coarse = float(name.split("/coarse=")[1]) if "/coarse=" in name else 0.0  # the planes it searches
+    return max(window, coarse), -p2, -p1
 
 
 def tiered_rules(rows: list[dict], fixed: list[str], kinds: tuple[str, ...]) -> dict[str, dict[str, list[float]]]:
@@ -179,7 +195,7 @@ def rank_and_print(table: dict[str, dict[str, list[float]]], fixed: list[str],
     print(f"{'candidate':{width}s} rule  " + "   ".join(f"{k}: L1-rel L1-inv C.P." for k in kinds) + "   mean C.P.")
     shown, listed = 0, set()
     for name, e in ranked:
-        if name in ("network", "sgm", "sgm-contrast", PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
+        if name in ("network", "sgm", "sgm-contrast", *PREVIOUS) or name in fixed or (allowed(e) and shown < 15):
             shown += name not in ("network", "sgm", "sgm-contrast") and name not in fixed
             listed.add(name)
             print(f"{name:{width}s} {'ok' if allowed(e) else '--':4s}  "
@@ -200,13 +216,15 @@ def main() -> None:
                         help=f"comma-separated kinds (default: the choice's six; more: {', '.join(MORE_KINDS)})")
     parser.add_argument("--low-penalties", action="store_true",
                         help="also the candidates of lower P1 / P2 (`LOW_PENALTIES`; an experiment)")
+    parser.add_argument("--coarse", action="store_true",
+                        help="also coarse-to-fine candidates over contrast (`COARSE`)")
     parser.add_argument("--wide", action="store_true",
                         help="also wider windows over contrast and SGM over the whole contrast volume (`WIDE`)")
     parser.add_argument("--contrast", action="store_true",
                         help="also the candidates matching contrast-normalised images (`CONTRAST`)")
     args = parser.parse_args()
     candidates = CANDIDATES + (LOW_PENALTIES if args.low_penalties else []) + (CONTRAST if args.contrast else []) \
-        + (WIDE if args.wide else [])
+        + (WIDE if args.wide else []) + (COARSE if args.coarse else [])
     kinds = tuple(args.kinds.split(","))
     if unknown := set(kinds) - set(KINDS + MORE_KINDS):
         parser.error(f"unknown kinds: {sorted(unknown)}")

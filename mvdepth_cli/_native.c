@@ -557,7 +557,7 @@ HOT static void window_select(const float *total, const float *cost, const int *
 }
 
 #ifdef HAVE_AVX2_PATH
-/* `window_sgm_pass` for kp = 8 or 16 labels (one or two AVX2 vectors), the same arithmetic in the
+/* `window_sgm_pass` for kp = 8, 16, 24 or 32 labels (one to four AVX2 vectors), the same arithmetic in the
  * same order: a path step is six unaligned loads of the predecessor's slot (in place, shifted by
  * its window's offset), three minima and two adds per vector, and a horizontal minimum. */
 AVX2 static inline float hmin8(__m256 v) {
@@ -578,8 +578,8 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
         return -1;
     }
     for (size_t i = 0; i < (size_t)2 * 4 * w * slot; i++) state[i] = INFINITY;
-    float cbuf[16], sbuf[16];
-    for (int j = 0; j < 16; j++) cbuf[j] = INFINITY;
+    float cbuf[32], sbuf[32];
+    for (int j = 0; j < 32; j++) cbuf[j] = INFINITY;
     const __m256 vp1 = _mm256_set1_ps(p1);
     const int s = backward ? -1 : 1;
 #define SLOT(row, dir, x) (state + ((((size_t)(row) * 4 + (dir)) * w) + (x)) * slot + pad)
@@ -591,7 +591,7 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
             const int x = backward ? w - 1 - jx : jx;
             const size_t p = (size_t)y * w + x;
             memcpy(cbuf, cost + p * k, sizeof(float) * (size_t)k);
-            __m256 c[2], sum[2];
+            __m256 c[4], sum[4];
             for (int v = 0; v < nv; v++) {
                 c[v] = _mm256_loadu_ps(cbuf + 8 * v);
                 sum[v] = _mm256_setzero_ps();
@@ -601,7 +601,7 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
                 int px, py, row;
                 const int has = predecessor(dir, i, jx, x, y, s, w, cur, prv, &px, &py, &row);
                 float *o = SLOT(cur, dir, x);
-                __m256 out[2];
+                __m256 out[4];
                 if (!has) {
                     for (int v = 0; v < nv; v++) out[v] = c[v];
                 } else {
@@ -652,7 +652,7 @@ static int window_sgm_dispatch(const float *cost, const int *lo, float *total, i
                                float p2, int backward, unsigned mask, int accumulate) {
 #ifdef HAVE_AVX2_PATH
     const int kp = (k + 7) / 8 * 8;
-    if (kp <= 16 && __builtin_cpu_supports("avx2"))
+    if (kp <= 32 && __builtin_cpu_supports("avx2"))
         return window_sgm_pass_avx2(cost, lo, total, h, w, k, kp, p1, p2, backward, mask, accumulate);
 #endif
     return window_sgm_pass(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate);

@@ -32,7 +32,9 @@ class HybridTier:
     the refinement matches (`HYBRID_COSTS`): "ad", the network's absolute differences of the
     normalised images (spread: that of the network's volume), or "contrast", the absolute
     differences of locally contrast-normalised images (`contrast.local_contrast`; spread 1, their
-    unit of contrast)."""
+    unit of contrast). `coarse`: first refine at half the size within +-coarse planes of the
+    network's estimate, then within +-window of that (`refine.hybrid_refine_coarse_to_fine`; the
+    band against the network's estimate); 0: one refinement."""
 
     below: float
     window: int
@@ -40,13 +42,13 @@ class HybridTier:
     band: float | None
     p1: float = 2.0
     cost: str = "ad"
+    coarse: int = 0
 
 
-# the hybrid's rule, tiers in order (the first whose `below` the residual is under): a wide window
-# where the images match exactly, a narrower one with a tighter band where they match less well,
-# none elsewhere; chosen on generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py)
-HYBRID_RULE = (HybridTier(0.3, 7, 8.0, None, cost="contrast"), HybridTier(0.5, 7, 16.0, 0.5, cost="contrast"),
-               HybridTier(float("inf"), 5, 8.0, 0.5, cost="contrast"))
+# the hybrid's rule, tiers in order (the first whose `below` the residual is under); chosen on
+# generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py): one tier for every image,
+# +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images
+HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15),)
 HYBRID_COSTS = ("ad", "contrast")
 CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
@@ -105,7 +107,8 @@ class Hybrid(Network):
     s the spread of the network's cost volume). window / p1 / p2 / band "auto" (band) or None (the
     others): chosen per image by `tier` from `HYBRID_RULE`; band: the network's value kept where the
     refined one is more than band x it away (None: no band); cost: what the refinement matches
-    (`HybridTier.cost`; None: the tier's)."""
+    (`HybridTier.cost`; None: the tier's); coarse: the window of a first refinement at half the
+    size (`HybridTier.coarse`; None: the tier's, 0: none)."""
 
     window: int | None = None
     p2: float | None = None
@@ -113,10 +116,12 @@ class Hybrid(Network):
     band: float | str | None = "auto"
     p1: float | None = None
     cost: str | None = None
+    coarse: int | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
-                                         "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost"}
+                                         "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost",
+                                         "hybrid_coarse": "coarse"}
 
     def __post_init__(self) -> None:
         if self.window is not None and (int(self.window) != self.window or self.window < 0):
@@ -128,6 +133,8 @@ class Hybrid(Network):
         if self.band != "auto" and self.band is not None and not (
                 not isinstance(self.band, str) and np.isfinite(self.band) and self.band >= 0):
             raise MvdepthError(f"hybrid band must be finite and >= 0, \"auto\" or None, got {self.band!r}")
+        if self.coarse is not None and (int(self.coarse) != self.coarse or self.coarse < 0):
+            raise MvdepthError(f"hybrid coarse window must be an integer >= 0, got {self.coarse}")
         if self.cost is not None and self.cost not in HYBRID_COSTS:
             raise MvdepthError(f"hybrid cost must be one of {', '.join(HYBRID_COSTS)}, got {self.cost!r}")
         size = (int(self.size[0]), int(self.size[1]))
@@ -136,6 +143,7 @@ class Hybrid(Network):
         self.window = None if self.window is None else int(self.window)
         self.p2 = None if self.p2 is None else float(self.p2)
         self.p1 = None if self.p1 is None else float(self.p1)
+        self.coarse = None if self.coarse is None else int(self.coarse)
         self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
@@ -145,7 +153,8 @@ class Hybrid(Network):
         rule = next(t for t in HYBRID_RULE if residual < t.below)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
                           rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band,
-                          rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost)
+                          rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost,
+                          rule.coarse if self.coarse is None else self.coarse)
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -167,22 +176,32 @@ class Hybrid(Network):
             prior = cv2.resize(prior, (w, h), interpolation=cv2.INTER_LINEAR)
         if tier.window == 0:  # no window: the prior as it is
             return prior
-        imgs, homs = predictor.views(rgbs, Ks, poses, w, h, "pixel")
+        def views(width: int, height: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+            imgs, homs = predictor.views(rgbs, Ks, poses, width, height, "pixel")
+            return ([contrast.local_contrast(img) for img in imgs] if tier.cost == "contrast" else imgs), homs
+
         if tier.cost == "contrast":
-            imgs, spread = [contrast.local_contrast(img) for img in imgs], CONTRAST_SPREAD
+            spread = CONTRAST_SPREAD
+        imgs, homs = views(w, h)
+        if tier.coarse:
+            small, small_homs = views(max(1, w // 2), max(1, h // 2))
+            return refine.hybrid_refine_coarse_to_fine((imgs[0], imgs[1:], homs), (small[0], small[1:], small_homs),
+                                                       predictor.inv_depths, prior, spread, tier.coarse, tier.window,
+                                                       tier.p1, tier.p2, band=tier.band, threads=threads)
         return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
                                     tier.p1, tier.p2, band=tier.band, threads=threads)
 
     def info(self) -> dict[str, Any]:
         tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
-                  "p2": t.p2, "band": t.band, "cost": t.cost} for t in HYBRID_RULE]
+                  "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse} for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
         return {"hybrid_window": "auto" if self.window is None else self.window,
                 "hybrid_p2": "auto" if self.p2 is None else self.p2,
                 "hybrid_rule": rule, "hybrid_size_px": list(self.size),
                 "sgm_p1": "auto" if self.p1 is None else self.p1,
-                "hybrid_cost": "auto" if self.cost is None else self.cost}
+                "hybrid_cost": "auto" if self.cost is None else self.cost,
+                "hybrid_coarse": "auto" if self.coarse is None else self.coarse}
 
 
 @dataclass
@@ -242,7 +261,7 @@ OPTIONS = frozenset(kw for cls in _CLASSES.values() for kw in cls.options)
 
 def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     """The method object for a name (with its `Predictor` keywords: hybrid_window, hybrid_p2,
-    hybrid_size, hybrid_band, hybrid_cost, sgm_p1, sgm_p2, sgm_cost, box), or `method` itself when it is one. Every option
+    hybrid_size, hybrid_band, hybrid_cost, hybrid_coarse, sgm_p1, sgm_p2, sgm_cost, box), or `method` itself when it is one. Every option
     is checked, also those of other methods (which are otherwise unused)."""
     if isinstance(method, DepthMethod):
         if options:

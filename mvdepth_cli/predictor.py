@@ -68,8 +68,8 @@ class Predictor:
     matching over the planes), or a `methods.DepthMethod` object; the classical methods need no
     weights. method_options, with a name: the method's settings, hybrid_window / hybrid_p2 (None:
     chosen per image by `hybrid_choice`), hybrid_size (W, H), hybrid_band ("auto": the rule's, None:
-    no band), hybrid_cost ("ad" | "contrast"; None: the rule's), sgm_p1 (also the hybrid's P1; for it
-    None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
+    no band), hybrid_cost ("ad" | "contrast"; None: the rule's), hybrid_coarse (None: the rule's),
+    sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it
     natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one chosen and

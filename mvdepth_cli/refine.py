@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from functools import partial
 
+import cv2
 import numpy as np
 
 from . import native
@@ -189,3 +190,27 @@ def hybrid_refine(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs
     costs = cost_volume_window(ref_hw3, meas_list_hw3, homs_list_d33, lo, k, threads=threads)
     total = window_sgm_aggregate(costs, lo, p1_factor * spread, p2_factor * spread, paths=paths, threads=threads)
     return select_in_window(total, lo, inv_depths_d, prior, costs, band=band, threads=threads)
+
+
+def hybrid_refine_coarse_to_fine(full: tuple[np.ndarray, Sequence[np.ndarray], Sequence[np.ndarray]],
+                                 coarse: tuple[np.ndarray, Sequence[np.ndarray], Sequence[np.ndarray]],
+                                 inv_depths_d: np.ndarray, prior_inv_hw: np.ndarray, spread: float,
+                                 coarse_window: int, window: int, p1_factor: float = 2.0, p2_factor: float = 32.0,
+                                 band: float | None = None, threads: int | None = None) -> np.ndarray:
+    """`hybrid_refine` twice, as tSGM does: first at the coarse images' size within +-coarse_window
+    planes of the prior (area-downsampled), then at the full size within +-window planes of the prior
+    plus the first stage's change to it, upsampled bilinearly (so that where the first stage kept
+    its prior the second starts from the prior itself); with a `band`, the prior is kept where the
+    result is more than band x it away.
+    full / coarse: (reference, measurement images, homographies) as `hybrid_refine` takes them;
+    prior at the full size (H, W) -> inverse depth (H, W) float32, 1/m."""
+    prior = np.asarray(prior_inv_hw, np.float32)
+    h, w = prior.shape
+    ch, cw = coarse[0].shape[:2]
+    coarse_prior = cv2.resize(prior, (cw, ch), interpolation=cv2.INTER_AREA)
+    first = hybrid_refine(*coarse, inv_depths_d, coarse_prior, spread, coarse_window, p1_factor, p2_factor,
+                          threads=threads)
+    start = prior + cv2.resize(first - coarse_prior, (w, h), interpolation=cv2.INTER_LINEAR)
+    second = hybrid_refine(*full, inv_depths_d, start, spread, window, p1_factor, p2_factor, threads=threads)
+    return _banded(second.reshape(-1), prior.reshape(-1), band).reshape(h, w)
+

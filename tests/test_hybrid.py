@@ -72,6 +72,25 @@ def test_hybrid_over_contrast_spanning_every_plane_is_sgm_over_the_contrast_imag
         classical.sgm_aggregate(cost_volume_fast(imgs[0], imgs[1:], homs, threads=1), 1.0, 16.0, threads=1), PLANES))
 
 
+def test_hybrid_coarse_window_is_checked_recorded_and_runs(tiny_weights) -> None:
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import HYBRID_RULE, Hybrid
+
+    with pytest.raises(MvdepthError, match="coarse"):
+        Hybrid(coarse=-1)
+    assert Hybrid(coarse=9).tier(0.0).coarse == 9 and Hybrid().tier(0.0).coarse == HYBRID_RULE[0].coarse
+    assert [t["coarse"] for t in Hybrid().info()["hybrid_rule"]["tiers"]] == [t.coarse for t in HYBRID_RULE]
+    scene = plane_scene(2.0, height=64, width=96)
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
+              hybrid_window=3, hybrid_band=None, hybrid_cost="contrast")
+    two = Predictor(hybrid_coarse=9, **kw)
+    out = two.predict(*scene)
+    np.testing.assert_array_equal(out, two.predict(*scene))
+    assert out.shape == (64, 96) and np.isfinite(out).all()
+    assert two.hybrid_info()["hybrid_coarse"] == 9
+    assert not np.array_equal(out, Predictor(hybrid_coarse=0, **kw).predict(*scene))
+
+
 def test_hybrid_cost_is_checked_and_recorded() -> None:
     from mvdepth_cli.errors import MvdepthError
     from mvdepth_cli.methods import HYBRID_COSTS, HYBRID_RULE, Hybrid
@@ -120,7 +139,7 @@ def test_the_rule_takes_the_first_tier_whose_residual_bound_the_image_is_under()
     bounds = [t.below for t in HYBRID_RULE]
     assert bounds == sorted(bounds) and bounds[-1] == float("inf")
     # each tier at most as bold as the one before: a narrower window, or the same with higher penalties
-    boldness = [(t.window, -t.p2, -t.p1) for t in HYBRID_RULE]
+    boldness = [(max(t.window, t.coarse), -t.p2, -t.p1) for t in HYBRID_RULE]
     assert boldness == sorted(boldness, reverse=True)
     auto = Hybrid()
     for i, tier in enumerate(HYBRID_RULE):

@@ -97,6 +97,18 @@ def test_window_sgm_follows_the_recursion_with_shifting_windows(direction: tuple
     np.testing.assert_allclose(out, _path_loop(cost, lo, 0.3, 1.1, *direction), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize("k", [7, 15, 21, 31])  # one to four vectors of the compiled path
+def test_window_sgm_of_wide_windows_follows_the_recursion(k: int) -> None:
+    rng = np.random.default_rng(k)
+    h, w = 9, 11
+    cost = rng.uniform(0.0, 2.0, (h, w, k)).astype(np.float32)
+    lo = np.clip(20 + rng.integers(-k, k + 1, (h, w)), 0, 64 - k).astype(np.int32)
+    out = refine.window_sgm_aggregate(cost, lo, 0.3, 1.1, directions=[(1, 1), (0, -1)], threads=1)
+    expected = _path_loop(cost, lo, 0.3, 1.1, 1, 1) + _path_loop(cost, lo, 0.3, 1.1, 0, -1)
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+
+
 def test_window_sgm_checks_its_inputs() -> None:
     with pytest.raises(ValueError, match="first planes"):
         refine.window_sgm_aggregate(np.zeros((3, 4, 5), np.float32), np.zeros((4, 3), np.int32), 1.0, 2.0)
@@ -133,6 +145,41 @@ def test_hybrid_refine_over_every_plane_equals_sgm_and_keeps_the_prior_without_i
     np.testing.assert_allclose(out, sgm, rtol=1e-5, atol=1e-6)
     blank = [np.zeros_like(imgs[0])] * 3  # every plane alike: nothing to learn from the images
     np.testing.assert_array_equal(refine.hybrid_refine(blank[0], blank[1:], homs, PLANES, prior, s, 3), prior)
+
+
+@pytest.mark.usefixtures("backend")
+def test_coarse_to_fine_is_the_full_refinement_of_the_coarse_ones_result() -> None:
+    import cv2
+
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=40, width=56)
+    imgs = [cost_volume.normalize_image(im) for im in [ref, *meas]]
+    homs = [geometry.plane_homographies(K, K, geometry.relative_pose(world_T_ref, T), PLANES) for T in poses]
+    K_half = np.diag([0.5, 0.5, 1.0]) @ K
+    K_half[:2, 2] = (K[:2, 2] + 0.5) / 2 - 0.5  # pixel centres of the half-size grid
+    small = [cv2.resize(im, (28, 20), interpolation=cv2.INTER_AREA) for im in imgs]
+    small_homs = [geometry.plane_homographies(K_half, K_half, geometry.relative_pose(world_T_ref, T), PLANES)
+                  for T in poses]
+    prior = np.full((40, 56), PLANES[40], np.float32)
+    full, coarse = (imgs[0], imgs[1:], homs), (small[0], small[1:], small_homs)
+    # the fine window over every plane: SGM at the full size, whatever the coarse stage did
+    out = refine.hybrid_refine_coarse_to_fine(full, coarse, PLANES, prior, 0.25, 5, 63, threads=1)
+    np.testing.assert_allclose(out, refine.hybrid_refine(*full, PLANES, prior, 0.25, 63, threads=1), rtol=1e-6)
+    # a fine window of one plane says nothing: the prior plus the coarse stage's change, upsampled
+    small_prior = cv2.resize(prior, (28, 20), interpolation=cv2.INTER_AREA)
+    first = refine.hybrid_refine(*coarse, PLANES, small_prior, 0.25, 9, threads=1)
+    out = refine.hybrid_refine_coarse_to_fine(full, coarse, PLANES, prior, 0.25, 9, 0, threads=1)
+    np.testing.assert_allclose(out, prior + cv2.resize(first - small_prior, (56, 40), interpolation=cv2.INTER_LINEAR),
+                               rtol=1e-6)
+    # the band is against the prior: nothing may move more than band x it
+    banded = refine.hybrid_refine_coarse_to_fine(full, coarse, PLANES, prior, 0.25, 9, 3, band=0.1, threads=1)
+    moved = banded != prior
+    assert np.all(np.abs(banded - prior) <= 0.1 * prior + 1e-6) and moved.any()
+    # a prior 7 planes off the plane at 2 m: the coarse stage (+-9) reaches it, the fine one (+-3) alone not
+    near = np.full((40, 56), PLANES[int(np.argmin(np.abs(PLANES - 0.5))) + 7], np.float32)
+    inner = (slice(6, -6), slice(6, -6))  # the border sees the warps' zero padding
+    found = refine.hybrid_refine_coarse_to_fine(full, coarse, PLANES, near, 0.25, 9, 3, threads=1)
+    alone = refine.hybrid_refine(*full, PLANES, near, 0.25, 3, threads=1)
+    assert np.mean(np.abs(1.0 / found[inner] - 2.0) < 0.1) > 0.9 > np.mean(np.abs(1.0 / alone[inner] - 2.0) < 0.1)
 
 
 @pytest.mark.usefixtures("backend")

@@ -495,7 +495,11 @@ def test_summary_names_the_default_method_and_the_precision_chosen(reference) ->
     out, _ = reference
     model = json.loads((out / "summary.json").read_text())["model"]
     assert model["method"] == "hybrid" and model["hybrid_window"] == "auto"
-    assert model["hybrid_rule"]["clean"]["window"] > model["hybrid_rule"]["noisy"]["window"]
+    from mvdepth_cli.methods import HYBRID_RULE
+
+    tiers = model["hybrid_rule"]["tiers"]
+    assert [(t["window"], t["coarse"], t["cost"]) for t in tiers] == [(t.window, t.coarse, t.cost) for t in HYBRID_RULE]
+    assert model["hybrid_cost"] == "auto" and model["hybrid_coarse"] == "auto"
     assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")
     assert model["mvdepth_version"] == __version__ and len(model["weights_sha256"]) == 16  # side by side
 
