@@ -120,3 +120,19 @@ def test_predict_writes_the_camera_of_its_reference(tmp_path: Path) -> None:
                                       "--intrinsics", str(first["K"]), "--method", "planesweep", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert [c.stem for c in read_cameras(out)] == ["ref"]
+
+
+def test_predict_cost_sets_what_sgm_matches_and_is_refused_for_planesweep(tmp_path: Path) -> None:
+    files = write_scene(tmp_path / "in", plane_scene(2.0))
+    args = ["predict", *map(str, files["images"]), "--poses", str(files["poses"]), "--intrinsics", str(files["K"])]
+    outs = []
+    for cost in ("ad", "contrast"):
+        out = tmp_path / cost
+        result = CliRunner().invoke(cli, [*args, "--method", "sgm", "--cost", cost, "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        outs.append((out / "ref.invdepth.exr").read_bytes())
+    assert outs[0] != outs[1]
+    bad = CliRunner().invoke(cli, [*args, "--method", "planesweep", "--cost", "contrast", "--out", str(tmp_path / "x")])
+    assert bad.exit_code != 0 and "--cost applies to the hybrid and sgm" in bad.output
+    assert len(bad.output.strip().splitlines()) == 1 and "Traceback" not in bad.output
+    assert not (tmp_path / "x" / "ref.invdepth.exr").exists()
