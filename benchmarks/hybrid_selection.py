@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvdepth_cli import classical, contrast, refine
-from mvdepth_cli.methods import CONTRAST_SPREAD
+from mvdepth_cli import classical, refine
+from mvdepth_cli.methods import CONTRAST_SPREAD, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.synthetic import SceneGenerator
@@ -120,10 +120,11 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
                "sgm": metrics(sgm.predict(*args))}
         if any(c[-1] == "contrast" and c[0] > 7 for c in candidates):  # --wide: SGM over every plane
             row["sgm-contrast"] = metrics(sgm_contrast.predict(*args))
-        contrast_imgs = [contrast.local_contrast(img) for img in imgs]
-        small, small_homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * (1 + len(meas_T)), [s.world_T_ref, *meas_T],
-                                      160, 128, "pixel")
-        small = [contrast.local_contrast(img) for img in small]
+        contrast_imgs = matched_images(imgs, "contrast")
+        if any(c[5:] and c[5] for c in candidates):  # coarse-to-fine candidates: the half-size images too
+            small, small_homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * (1 + len(meas_T)),
+                                          [s.world_T_ref, *meas_T], 160, 128, "pixel")
+            small = matched_images(small, "contrast")
         for window, p1, p2, band, *more in candidates:
             cost, coarse = (more + ["ad", 0][len(more):])[:2]
             ad = cost == "ad"

@@ -56,6 +56,16 @@ HYBRID_NOISY = (HYBRID_RULE[-1].window, HYBRID_RULE[-1].p2)  # and of the noisie
 HYBRID_SIZE = (320, 256)  # (W, H) at which the hybrid refines: SGM's and the accuracy protocol's resolution
 
 
+def matched_images(imgs_hw3: list[np.ndarray], cost: str) -> list[np.ndarray]:
+    """The images (normalised, reference first) whose absolute differences make the cost `cost`
+    (`HYBRID_COSTS`): as they are for "ad", `contrast.local_contrast` of each for "contrast"."""
+    if cost == "ad":
+        return imgs_hw3
+    from . import contrast  # noqa: PLC0415
+
+    return [contrast.local_contrast(img) for img in imgs_hw3]
+
+
 def _numpy_cost(cost_dhw: np.ndarray | torch.Tensor) -> np.ndarray:
     return cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
 
@@ -166,22 +176,29 @@ class Hybrid(Network):
         """-> inverse depth (1/m) at `size`: the prior (any size, resized bilinearly) refined there by
         `refine.hybrid_refine` over the tier's cost, its penalties scaled by the spread of `cost_dhw`
         (the network's volume; "ad") or by 1 ("contrast": the images' unit of local contrast)."""
-        from . import classical, contrast, refine  # noqa: PLC0415
+        from . import classical, refine  # noqa: PLC0415
 
         w, h = self.size
-        spread, residual = classical.hybrid_statistics(_numpy_cost(cost_dhw))
-        tier = self.tier(residual)
+        # the volume's statistics (a sort over its planes) only where something depends on them: the
+        # residual where the rule has tiers to choose between, the spread for the "ad" cost
+        stats = None
+        if len(HYBRID_RULE) > 1:
+            stats = classical.hybrid_statistics(_numpy_cost(cost_dhw))
+        tier = self.tier(0.0 if stats is None else stats[1])
+        if tier.cost == "contrast":
+            spread = CONTRAST_SPREAD
+        else:
+            spread = (stats or classical.hybrid_statistics(_numpy_cost(cost_dhw)))[0]
         prior = np.asarray(prior_inv_hw, np.float32)
         if prior.shape != (h, w):
             prior = cv2.resize(prior, (w, h), interpolation=cv2.INTER_LINEAR)
         if tier.window == 0:  # no window: the prior as it is
             return prior
+
         def views(width: int, height: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
             imgs, homs = predictor.views(rgbs, Ks, poses, width, height, "pixel")
-            return ([contrast.local_contrast(img) for img in imgs] if tier.cost == "contrast" else imgs), homs
+            return matched_images(imgs, tier.cost), homs
 
-        if tier.cost == "contrast":
-            spread = CONTRAST_SPREAD
         imgs, homs = views(w, h)
         if tier.coarse:
             small, small_homs = views(max(1, w // 2), max(1, h // 2))
@@ -240,9 +257,7 @@ class SGM(DepthMethod):
             raise MvdepthError(f"sgm cost must be one of {', '.join(HYBRID_COSTS)}, got {self.cost!r}")
 
     def matched_images(self, imgs_hw3: list[np.ndarray]) -> list[np.ndarray]:
-        from . import contrast  # noqa: PLC0415
-
-        return imgs_hw3 if self.cost == "ad" else [contrast.local_contrast(img) for img in imgs_hw3]
+        return matched_images(imgs_hw3, self.cost)
 
     def infer(self, predictor: Predictor, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,
               threads: int | None) -> np.ndarray:
@@ -283,11 +298,8 @@ def cost_options(method: str, cost: str | None) -> dict[str, str]:
     their own choosing: a one-line error."""
     if cost is None:
         return {}
-    if cost not in HYBRID_COSTS:
-        raise MvdepthError(f"cost must be one of {', '.join(HYBRID_COSTS)}, got {cost!r}")
-    if method == "hybrid":
+    if method == "hybrid":  # the value is checked where it is used (`Hybrid`, `SGM`)
         return {"hybrid_cost": cost}
     if method == "sgm":
         return {"sgm_cost": cost}
     raise MvdepthError(f"--cost applies to the hybrid and sgm methods, not to {method}")
-

@@ -137,8 +137,7 @@ class Predictor:
                           "unobservable and the result is a guess", NoBaselineWarning, stacklevel=3)
         w, h = self.net_width, self.net_height
         imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, self.settings.sampling)
-        if not self.depth_method.uses_network:
-            imgs = self.depth_method.matched_images(imgs)
+        imgs = self.depth_method.matched_images(imgs)  # the network's: as they are
         if self.device.type == "cuda":
             to_t = lambda a: torch.from_numpy(a).to(self.device).permute(2, 0, 1)  # noqa: E731
             cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],

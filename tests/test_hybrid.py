@@ -67,7 +67,7 @@ def test_hybrid_over_contrast_spanning_every_plane_is_sgm_over_the_contrast_imag
     expected = classical.winner_take_all(classical.sgm_aggregate(full, 1.0, 16.0, threads=1), PLANES)
     np.testing.assert_allclose(hybrid.predict(*scene), expected, rtol=1e-5, atol=1e-6)
     assert hybrid.hybrid_info()["hybrid_cost"] == "contrast"
-    # the gain and offset of an exposure change do not move it (the floor scales with the gain)
+    # and it is not SGM over the images as they are
     assert not np.allclose(expected, classical.winner_take_all(
         classical.sgm_aggregate(cost_volume_fast(imgs[0], imgs[1:], homs, threads=1), 1.0, 16.0, threads=1), PLANES))
 
