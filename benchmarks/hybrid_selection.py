@@ -8,7 +8,9 @@ noise, blur, vignetting, exposure change, as in training), light (the same effec
 measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
 and 5 mm of translation per axis, one sigma; the images rendered from the true poses; `--kinds` may
 add clean+pose3 and light+pose3, three times those errors, and ordinary-1, clean-1, light-1, one
-measurement frame instead of two: what is occluded in it has no view), then the
+measurement frame instead of two: what is occluded in it has no view, and clean-wide, ordinary-wide,
+clean-1-wide, baselines three times as long: several pixels of image motion between neighbouring
+planes, as in stereo benchmarks), then the
 refinement (`refine.hybrid_refine`) with every candidate (window, P1, P2, band), and per
 image the rules "candidate A where the residual of the network's cost volume
 (`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", each tier
@@ -57,6 +59,13 @@ WIDE = [(10, 2.0, 8.0, None, "contrast"), (10, 2.0, 8.0, 0.5, "contrast"), (15, 
 # `--coarse` adds these: +-c planes at 160x128 first, then +-w at 320x256 (the sixth entry: c)
 COARSE = [(3, 2.0, 8.0, None, "contrast", 15), (3, 2.0, 8.0, 0.5, "contrast", 15), (5, 2.0, 8.0, None, "contrast", 15),
           (5, 2.0, 8.0, 0.5, "contrast", 15), (3, 2.0, 16.0, 0.5, "contrast", 15), (3, 2.0, 8.0, 0.5, "contrast", 10)]
+# `--sub` adds these: the coarse-to-fine rule with labels between planes more than s px apart in
+# the images (the seventh entry: s; `refine.labels_per_plane`)
+SUB = [(3, 2.0, 8.0, None, "contrast", 15, 1.0), (3, 2.0, 8.0, None, "contrast", 15, 2.0),
+       (3, 2.0, 8.0, None, "contrast", 15, 3.0)]
+# `--smooth` adds these: that rule with more smoothing, for tiers of noisier images (higher residuals)
+SMOOTH = [(3, 2.0, 16.0, None, "contrast", 15, 3.0), (3, 2.0, 32.0, None, "contrast", 15, 3.0),
+          (3, 4.0, 32.0, None, "contrast", 15, 3.0)]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
@@ -64,7 +73,10 @@ LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7,
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
 ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (occlusions one side has no view of)
-MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1")  # --kinds may add them
+WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (`SceneGenerator(baseline_scale=...)`)
+WIDE_BASELINE_SCALE = 3.0
+MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
+              "clean-1-wide")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
 # degrees of rotation, metres of translation per axis (one sigma): a good SLAM / VIO system's
 # errors ("+pose") and three times those ("+pose3": a weaker one, or a headset's tracking)
@@ -81,9 +93,11 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple
     return world_T_cam @ delta
 
 
-def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0) -> str:
+def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0,
+                   sub_px: float | None = None) -> str:
     return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}" + \
-        ("" if cost == "ad" else f"/{cost}") + (f"/coarse={coarse}" if coarse else "")
+        ("" if cost == "ad" else f"/{cost}") + (f"/coarse={coarse}" if coarse else "") + \
+        (f"/sub={sub_px:g}px" if sub_px else "")
 KEYS = ("l1_rel", "l1_inv", "cp")
 # the rules shipped before (printed whatever their rank): over the network's costs, then over contrast
 PREVIOUS = ("w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 "
@@ -95,9 +109,11 @@ PREVIOUS = ("w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple],
                sgm_contrast: Predictor | None = None) -> list[dict]:
     """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
-    n_meas = 1 if kind.endswith(ONE_FRAME) else 2
+    wide = kind.endswith(WIDE_BASELINE)
+    n_meas = 1 if kind.removesuffix(WIDE_BASELINE).endswith(ONE_FRAME) else 2
     gen = SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
-                         sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0)
+                         sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
+                         baseline_scale=WIDE_BASELINE_SCALE if wide else 1.0)
     rows = []
     for i in tqdm(range(n), desc=kind, unit="scene"):
         s = gen.sample(FIRST_SEED + i)
@@ -126,17 +142,17 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
                                           [s.world_T_ref, *meas_T], 160, 128, "pixel")
             small = matched_images(small, "contrast")
         for window, p1, p2, band, *more in candidates:
-            cost, coarse = (more + ["ad", 0][len(more):])[:2]
+            cost, coarse, sub_px = (more + ["ad", 0, None][len(more):])[:3]
             ad = cost == "ad"
             if coarse:
                 out = refine.hybrid_refine_coarse_to_fine(
                     (contrast_imgs[0], contrast_imgs[1:], homs), (small[0], small[1:], small_homs), sgm.inv_depths,
-                    prior, CONTRAST_SPREAD, coarse, window, p1, p2, band=band)
+                    prior, CONTRAST_SPREAD, coarse, window, p1, p2, band=band, sub_px=sub_px)
             else:
                 out = refine.hybrid_refine(*((imgs[0], imgs[1:]) if ad else (contrast_imgs[0], contrast_imgs[1:])),
                                            homs, sgm.inv_depths, prior, spread if ad else CONTRAST_SPREAD, window, p1,
                                            p2, band=band)
-            row[candidate_name(window, p1, p2, band, cost, coarse)] = metrics(out)
+            row[candidate_name(window, p1, p2, band, cost, coarse, sub_px)] = metrics(out)
         rows.append(row)
     return rows
 
@@ -145,7 +161,7 @@ def boldness(name: str) -> tuple[float, float, float]:
     """(window, -P2, -P1) of a candidate's name: a rule's tiers go from the boldest (widest window,
     lowest penalties) for the cleanest images to ever more cautious ones."""
     window, p1, p2 = (float(part.split("=")[-1]) for part in name[1:].split("/")[:3])
-    coarse = float(name.split("/coarse=")[1]) if "/coarse=" in name else 0.0  # the planes it searches
+    coarse = float(name.split("/coarse=")[1].split("/")[0]) if "/coarse=" in name else 0.0  # the planes it searches
     return max(window, coarse), -p2, -p1
 
 
@@ -221,11 +237,16 @@ def main() -> None:
                         help="also coarse-to-fine candidates over contrast (`COARSE`)")
     parser.add_argument("--wide", action="store_true",
                         help="also wider windows over contrast and SGM over the whole contrast volume (`WIDE`)")
+    parser.add_argument("--smooth", action="store_true",
+                        help="also that rule with higher penalties (`SMOOTH`), for tiers of noisier images")
+    parser.add_argument("--sub", action="store_true",
+                        help="also the coarse-to-fine rule with labels between planes (`SUB`)")
     parser.add_argument("--contrast", action="store_true",
                         help="also the candidates matching contrast-normalised images (`CONTRAST`)")
     args = parser.parse_args()
     candidates = CANDIDATES + (LOW_PENALTIES if args.low_penalties else []) + (CONTRAST if args.contrast else []) \
-        + (WIDE if args.wide else []) + (COARSE if args.coarse else [])
+        + (WIDE if args.wide else []) + (COARSE if args.coarse else []) + (SUB if args.sub else []) \
+        + (SMOOTH if args.smooth else [])
     kinds = tuple(args.kinds.split(","))
     if unknown := set(kinds) - set(KINDS + MORE_KINDS):
         parser.error(f"unknown kinds: {sorted(unknown)}")

@@ -5,7 +5,9 @@ Each checkpoint runs end to end (`Predictor.predict`, 320x256, two measurement f
 method unless --methods says otherwise) on the same unseen scenes of `mvdepth_cli.synthetic` (seeds
 from 20,000,000 on; training uses seeds below 400,000, its validation 1,000,000,000 on, the tests
 10,000,000 on, the hybrid's choice of window 30,000,000 on, the accuracy benchmark 40,000,000 on),
-rendered ordinary (with sensor effects, as in training) and clean (the same scenes without them).
+rendered ordinary (with sensor effects, as in training) and clean (the same scenes without them),
+and with `--kinds` also ordinary-wide and clean-wide (three times the baselines: several pixels
+of image motion between neighbouring planes).
 Prints one table (mean over scenes of L1-rel, L1-inv, sc-inv, C.P., per kind and the mean C.P. of
 the kinds) and writes JSON. The real data of shared/data is never used to choose between models:
 `benchmarks/accuracy.py` measures the chosen one.
@@ -28,6 +30,8 @@ from mvdepth_cli.predictor import DEFAULT_METHOD, Predictor
 from mvdepth_cli.synthetic import SceneGenerator
 
 FIRST_SEED = 20_000_000
+KINDS = ("ordinary", "clean", "ordinary-wide", "clean-wide")  # -wide: three times the baselines
+WIDE_BASELINE_SCALE = 3.0
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp")
 
 
@@ -45,7 +49,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", type=Path)
     parser.add_argument("--scenes", type=int, default=80)
-    parser.add_argument("--kinds", default="ordinary,clean")
+    parser.add_argument("--kinds", default="ordinary,clean", help=f"comma-separated, of {', '.join(KINDS)}")
     parser.add_argument("--methods", default=DEFAULT_METHOD)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
@@ -54,7 +58,11 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     kinds = [k for k in args.kinds.split(",") if k]
-    scenes = {kind: [SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind == "clean").sample(FIRST_SEED + k)
+    if unknown := set(kinds) - set(KINDS):
+        parser.error(f"unknown kinds: {sorted(unknown)} (known: {', '.join(KINDS)})")
+    scenes = {kind: [SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"),
+                                    baseline_scale=WIDE_BASELINE_SCALE if kind.endswith("-wide") else 1.0
+                                    ).sample(FIRST_SEED + k)
                      for k in range(args.scenes)] for kind in kinds}
     results: dict = {}
     print(f"{'checkpoint':48s} {'method':8s} " + " ".join(f"{kind[:5]:>5s} {'L1-rel':>7s} {'L1-inv':>7s} {'C.P. %':>7s}"

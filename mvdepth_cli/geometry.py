@@ -189,3 +189,23 @@ def plane_homographies(
     inv_d = np.asarray(inv_depths, dtype=np.float64).reshape(-1, 1, 1)
     M = R[None] + inv_d * np.outer(t, n)[None]
     return np.asarray(K_meas, dtype=np.float64)[None] @ M @ K_ref_inv[None]
+
+
+def plane_step_px(homs_list_d33: list[np.ndarray], width: int, height: int, grid_px: int = 32) -> np.ndarray:
+    """Image motion between neighbouring sweep planes -> (D - 1,) float64 pixels: for planes i and
+    i + 1, the largest distance between where they take a reference pixel (over a `grid_px` grid of
+    the width x height image and its last row and column, over the measurement frames given). Above
+    ~1-2 px the sweep skips texture between planes (aliasing). homs_list_d33: one (D, 3, 3) stack per
+    measurement frame, reference pixel -> measurement pixel (`plane_homographies`)."""
+    ys, xs = np.meshgrid(np.unique(np.r_[np.arange(0, height, grid_px), height - 1]),
+                         np.unique(np.r_[np.arange(0, width, grid_px), width - 1]), indexing="ij")
+    pix_3n = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float64)
+    step = np.zeros(len(homs_list_d33[0]) - 1)
+    for homs in homs_list_d33:
+        q = np.einsum("dij,jn->din", np.asarray(homs, np.float64), pix_3n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = q[:, :2] / q[:, 2:3]
+            ahead = (q[:-1, 2] > 0) & (q[1:, 2] > 0)  # both in front of the measurement camera
+            dist = np.where(ahead, np.linalg.norm(np.diff(uv, axis=0), axis=1), 0.0)
+        step = np.maximum(step, np.nan_to_num(dist, nan=0.0, posinf=0.0).max(axis=1))
+    return step

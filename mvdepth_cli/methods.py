@@ -34,7 +34,10 @@ class HybridTier:
     differences of locally contrast-normalised images (`contrast.local_contrast`; spread 1, their
     unit of contrast). `coarse`: first refine at half the size within +-coarse planes of the
     network's estimate, then within +-window of that (`refine.hybrid_refine_coarse_to_fine`; the
-    band against the network's estimate); 0: one refinement."""
+    band against the network's estimate); 0: one refinement. `sub_px`: in the (last) refinement,
+    labels between neighbouring planes where those are more than sub_px pixels apart in the
+    measurement images (`refine.labels_per_plane`: wide baselines, long focal lengths); None: the
+    planes only."""
 
     below: float
     window: int
@@ -43,12 +46,14 @@ class HybridTier:
     p1: float = 2.0
     cost: str = "ad"
     coarse: int = 0
+    sub_px: float | None = None
 
 
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under); chosen on
 # generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py): one tier for every image,
-# +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images
-HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15),)
+# +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images, with labels
+# between planes that are more than 3 px apart in the images (wide baselines)
+HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0),)
 HYBRID_COSTS = ("ad", "contrast")
 CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
@@ -118,7 +123,8 @@ class Hybrid(Network):
     others): chosen per image by `tier` from `HYBRID_RULE`; band: the network's value kept where the
     refined one is more than band x it away (None: no band); cost: what the refinement matches
     (`HybridTier.cost`; None: the tier's); coarse: the window of a first refinement at half the
-    size (`HybridTier.coarse`; None: the tier's, 0: none)."""
+    size (`HybridTier.coarse`; None: the tier's, 0: none); sub_px: the largest image motion between
+    labels before labels are added between planes (`HybridTier.sub_px`; None: the tier's, 0: never)."""
 
     window: int | None = None
     p2: float | None = None
@@ -127,11 +133,12 @@ class Hybrid(Network):
     p1: float | None = None
     cost: str | None = None
     coarse: int | None = None
+    sub_px: float | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
                                          "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost",
-                                         "hybrid_coarse": "coarse"}
+                                         "hybrid_coarse": "coarse", "hybrid_sub_px": "sub_px"}
 
     def __post_init__(self) -> None:
         if self.window is not None and (int(self.window) != self.window or self.window < 0):
@@ -147,6 +154,9 @@ class Hybrid(Network):
             raise MvdepthError(f"hybrid coarse window must be an integer >= 0, got {self.coarse}")
         if self.cost is not None and self.cost not in HYBRID_COSTS:
             raise MvdepthError(f"hybrid cost must be one of {', '.join(HYBRID_COSTS)}, got {self.cost!r}")
+        if self.sub_px is not None and (isinstance(self.sub_px, str) or not (np.isfinite(self.sub_px)
+                                                                            and self.sub_px >= 0)):
+            raise MvdepthError(f"hybrid sub-plane step must be finite and >= 0 pixels (0: none), got {self.sub_px!r}")
         size = (int(self.size[0]), int(self.size[1]))
         if min(size) < 1:
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
@@ -154,17 +164,20 @@ class Hybrid(Network):
         self.p2 = None if self.p2 is None else float(self.p2)
         self.p1 = None if self.p1 is None else float(self.p1)
         self.coarse = None if self.coarse is None else int(self.coarse)
+        self.sub_px = None if self.sub_px is None else float(self.sub_px)
         self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
     def tier(self, residual: float) -> HybridTier:
         """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
-        (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band` / `cost`, where given, instead."""
+        (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band` / `cost` / `coarse` /
+        `sub_px`, where given, instead (sub_px 0: None, no labels between planes)."""
         rule = next(t for t in HYBRID_RULE if residual < t.below)
+        sub_px = rule.sub_px if self.sub_px is None else (self.sub_px or None)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
                           rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band,
                           rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost,
-                          rule.coarse if self.coarse is None else self.coarse)
+                          rule.coarse if self.coarse is None else self.coarse, sub_px)
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -174,8 +187,10 @@ class Hybrid(Network):
     def refine(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
                prior_inv_hw: np.ndarray, cost_dhw: np.ndarray | torch.Tensor, threads: int | None) -> np.ndarray:
         """-> inverse depth (1/m) at `size`: the prior (any size, resized bilinearly) refined there by
-        `refine.hybrid_refine` over the tier's cost, its penalties scaled by the spread of `cost_dhw`
-        (the network's volume; "ad") or by 1 ("contrast": the images' unit of local contrast)."""
+        `refine.hybrid_refine` (coarse to fine where the tier says) over the tier's cost, its
+        penalties scaled by the spread of `cost_dhw` (the network's volume; "ad") or by 1
+        ("contrast": the images' unit of local contrast), with labels between planes further apart
+        than the tier's sub_px in the images."""
         from . import classical, refine  # noqa: PLC0415
 
         w, h = self.size
@@ -204,13 +219,15 @@ class Hybrid(Network):
             small, small_homs = views(max(1, w // 2), max(1, h // 2))
             return refine.hybrid_refine_coarse_to_fine((imgs[0], imgs[1:], homs), (small[0], small[1:], small_homs),
                                                        predictor.inv_depths, prior, spread, tier.coarse, tier.window,
-                                                       tier.p1, tier.p2, band=tier.band, threads=threads)
+                                                       tier.p1, tier.p2, band=tier.band, threads=threads,
+                                                       sub_px=tier.sub_px)
         return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
-                                    tier.p1, tier.p2, band=tier.band, threads=threads)
+                                    tier.p1, tier.p2, band=tier.band, threads=threads, sub_px=tier.sub_px)
 
     def info(self) -> dict[str, Any]:
         tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
-                  "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse} for t in HYBRID_RULE]
+                  "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse, "sub_px": t.sub_px}
+                 for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
         return {"hybrid_window": "auto" if self.window is None else self.window,
@@ -218,7 +235,8 @@ class Hybrid(Network):
                 "hybrid_rule": rule, "hybrid_size_px": list(self.size),
                 "sgm_p1": "auto" if self.p1 is None else self.p1,
                 "hybrid_cost": "auto" if self.cost is None else self.cost,
-                "hybrid_coarse": "auto" if self.coarse is None else self.coarse}
+                "hybrid_coarse": "auto" if self.coarse is None else self.coarse,
+                "hybrid_sub_px": "auto" if self.sub_px is None else self.sub_px}
 
 
 @dataclass
@@ -276,8 +294,9 @@ OPTIONS = frozenset(kw for cls in _CLASSES.values() for kw in cls.options)
 
 def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     """The method object for a name (with its `Predictor` keywords: hybrid_window, hybrid_p2,
-    hybrid_size, hybrid_band, hybrid_cost, hybrid_coarse, sgm_p1, sgm_p2, sgm_cost, box), or `method` itself when it is one. Every option
-    is checked, also those of other methods (which are otherwise unused)."""
+    hybrid_size, hybrid_band, hybrid_cost, hybrid_coarse, hybrid_sub_px, sgm_p1, sgm_p2, sgm_cost,
+    box), or `method` itself when it is one. Every option is checked, also those of other methods
+    (which are otherwise unused)."""
     if isinstance(method, DepthMethod):
         if options:
             raise TypeError(f"{', '.join(sorted(options))}: set these on the method object given")

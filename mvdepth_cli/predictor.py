@@ -69,6 +69,8 @@ class Predictor:
     weights. method_options, with a name: the method's settings, hybrid_window / hybrid_p2 (None:
     chosen per image by `hybrid_choice`), hybrid_size (W, H), hybrid_band ("auto": the rule's, None:
     no band), hybrid_cost ("ad" | "contrast"; None: the rule's), hybrid_coarse (None: the rule's),
+    hybrid_sub_px (pixels of image motion between labels before labels go between planes; None: the
+    rule's, 0: never),
     sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it

@@ -8,7 +8,9 @@ to the window (`cost_window.cost_volume_window`; `cost_window.window_costs` from
 `window_sgm_aggregate` is semi-global aggregation over them: a path's predecessor holds other
 planes, so its states are aligned plane by plane and a plane outside its window counts as +inf
 (reachable only through the P2 jump). With every pixel's window
-spanning all planes it is `classical.sgm_aggregate`. Nothing here knows of the network.
+spanning all planes it is `classical.sgm_aggregate`. Where neighbouring planes are far apart in the
+images, labels can go between them (`subdivided_planes`, `labels_per_plane`): the same machinery
+over a finer, still uniform, set of inverse depths. Nothing here knows of the network.
 
 The compiled kernels (`native`) do both where they were built; the numpy code here gives the same
 numbers to float32 rounding (tests compare them) and is the reference.
@@ -23,8 +25,51 @@ import numpy as np
 
 from . import native
 from .classical import _label_to_inv_depth, _refined_position
+from .geometry import plane_step_px
 from .sgm_sweep import check_penalties, check_threads, kernel_workers, path_directions, raster_passes
 from .cost_window import cost_volume_window
+
+
+MAX_WINDOW_LABELS = 15  # +-15 labels (31): the most the window SGM kernel's vector path takes
+SUB_PERCENTILE = 90.0  # the image motion per plane that sets the labels: its 90th percentile over the prior's pixels
+
+
+def subdivided_planes(inv_depths_d: np.ndarray, homs_list_d33: Sequence[np.ndarray],
+                      n: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """n labels per interval between neighbouring planes -> ((D - 1) n + 1,) inverse depths (1/m),
+    uniform in inverse depth between neighbours (every n-th one a plane of `inv_depths_d`), and
+    their homographies, one stack per measurement frame. Exact: a fronto-parallel plane's
+    homography K_m (R + t n^T / d) K_r^-1 is affine in its inverse depth 1/d."""
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"need at least one label per plane interval, got {n}")
+    inv = np.asarray(inv_depths_d, np.float64)
+    if n == 1:
+        return np.asarray(inv_depths_d), list(homs_list_d33)
+    t_f = np.arange((len(inv) - 1) * n + 1) / n
+    i0 = np.minimum(np.floor(t_f).astype(np.intp), len(inv) - 2)
+    frac = t_f - i0
+    fine = inv[i0] * (1.0 - frac) + inv[i0 + 1] * frac
+    homs = [np.asarray(H, np.float64)[i0] * (1.0 - frac)[:, None, None] + np.asarray(H, np.float64)[i0 + 1]
+            * frac[:, None, None] for H in homs_list_d33]
+    return fine.astype(np.asarray(inv_depths_d).dtype), homs
+
+
+def labels_per_plane(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, homs_list_d33: Sequence[np.ndarray],
+                     sub_px: float, window: int) -> int:
+    """How many labels each plane interval needs for neighbouring labels to be at most `sub_px`
+    apart in the measurement images (`geometry.plane_step_px` at the prior's planes, its
+    `SUB_PERCENTILE`th percentile over every 4th pixel of every 4th row), within
+    +-`MAX_WINDOW_LABELS` labels for +-`window` planes -> n >= 1."""
+    if not (np.isfinite(sub_px) and sub_px > 0):
+        raise ValueError(f"sub-plane step must be finite and > 0 pixels, got {sub_px}")
+    h, w = np.shape(prior_inv_hw)
+    step_px = plane_step_px(list(homs_list_d33), w, h)
+    every_4th = np.asarray(prior_inv_hw, np.float64)[::4, ::4]  # a statistic: a 16th of the pixels tells it
+    plane = np.interp(every_4th, inv_depths_d, np.arange(len(inv_depths_d)))
+    at_prior = step_px[np.clip(plane.astype(np.intp), 0, len(step_px) - 1)]
+    n = int(np.ceil(np.percentile(at_prior, SUB_PERCENTILE) / sub_px))
+    return max(1, min(n, MAX_WINDOW_LABELS // max(int(window), 1)))
 
 
 def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: int) -> np.ndarray:
@@ -171,7 +216,7 @@ def _banded(inv_p: np.ndarray, prior_p: np.ndarray, band: float | None) -> np.nd
 def hybrid_refine(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_list_d33: Sequence[np.ndarray],
                   inv_depths_d: np.ndarray, prior_inv_hw: np.ndarray, spread: float, window: int = 3,
                   p1_factor: float = 2.0, p2_factor: float = 32.0, paths: int = 8, band: float | None = None,
-                  threads: int | None = None) -> np.ndarray:
+                  threads: int | None = None, sub_px: float | None = None) -> np.ndarray:
     """A prior inverse depth refined by the cost volume's own precision -> (H, W) float32, 1/m.
 
     The volume of the +-`window` planes around the prior's plane (`window_planes`,
@@ -179,12 +224,19 @@ def hybrid_refine(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs
     P1 = p1_factor s, P2 = p2_factor s, s = `spread` in cost units), the minimum in each window
     (`select_in_window`: the prior kept where the window says nothing, or, with a `band`, where the
     minimum is more than band x the prior away from it). Images, homographies as
-    `cost_volume.cost_volume_fast`, at the prior's size (H, W)."""
+    `cost_volume.cost_volume_fast`, at the prior's size (H, W). sub_px: where neighbouring planes
+    are further apart than that in the images (pixels), labels between the planes
+    (`labels_per_plane`, `subdivided_planes`): +-window planes are then +-window x n labels."""
     prior = np.asarray(prior_inv_hw, np.float32)
     if prior.shape != tuple(ref_hw3.shape[:2]):
         raise ValueError(f"prior of shape {prior.shape} for images of {ref_hw3.shape[:2]}")
     if not np.isfinite(spread) or spread < 0:
         raise ValueError(f"spread must be finite and >= 0, got {spread}")
+    if sub_px is not None and window > 0:
+        n = labels_per_plane(prior, inv_depths_d, homs_list_d33, sub_px, window)
+        if n > 1:
+            inv_depths_d, homs_list_d33 = subdivided_planes(inv_depths_d, homs_list_d33, n)
+            window *= n
     lo = window_planes(prior, inv_depths_d, window)
     k = min(2 * int(window) + 1, len(inv_depths_d))
     costs = cost_volume_window(ref_hw3, meas_list_hw3, homs_list_d33, lo, k, threads=threads)
@@ -196,11 +248,13 @@ def hybrid_refine_coarse_to_fine(full: tuple[np.ndarray, Sequence[np.ndarray], S
                                  coarse: tuple[np.ndarray, Sequence[np.ndarray], Sequence[np.ndarray]],
                                  inv_depths_d: np.ndarray, prior_inv_hw: np.ndarray, spread: float,
                                  coarse_window: int, window: int, p1_factor: float = 2.0, p2_factor: float = 32.0,
-                                 band: float | None = None, threads: int | None = None) -> np.ndarray:
+                                 band: float | None = None, threads: int | None = None,
+                                 sub_px: float | None = None) -> np.ndarray:
     """`hybrid_refine` twice, as tSGM does: first at the coarse images' size within +-coarse_window
     planes of the prior (area-downsampled), then at the full size within +-window planes of the prior
     plus the first stage's change to it, upsampled bilinearly (so that where the first stage kept
-    its prior the second starts from the prior itself); with a `band`, the prior is kept where the
+    its prior the second starts from the prior itself; with `sub_px`, over labels between the planes
+    where they are further apart than that: `hybrid_refine`); with a `band`, the prior is kept where the
     result is more than band x it away.
     full / coarse: (reference, measurement images, homographies) as `hybrid_refine` takes them;
     prior at the full size (H, W) -> inverse depth (H, W) float32, 1/m."""
@@ -211,6 +265,7 @@ def hybrid_refine_coarse_to_fine(full: tuple[np.ndarray, Sequence[np.ndarray], S
     first = hybrid_refine(*coarse, inv_depths_d, coarse_prior, spread, coarse_window, p1_factor, p2_factor,
                           threads=threads)
     start = prior + cv2.resize(first - coarse_prior, (w, h), interpolation=cv2.INTER_LINEAR)
-    second = hybrid_refine(*full, inv_depths_d, start, spread, window, p1_factor, p2_factor, threads=threads)
+    second = hybrid_refine(*full, inv_depths_d, start, spread, window, p1_factor, p2_factor, threads=threads,
+                           sub_px=sub_px)
     return _banded(second.reshape(-1), prior.reshape(-1), band).reshape(h, w)
 

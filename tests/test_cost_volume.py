@@ -60,11 +60,11 @@ def test_identical_measurement_frames_do_not_change_the_volume():
 
 
 def test_out_of_view_samples_compare_against_zero():
-    inv_depths = inverse_depth_planes(2, 0.5, 50.0)
     ref_n = np.full((8, 8, 3), 1.0, np.float32)
     meas_n = [np.full((8, 8, 3), 3.0, np.float32)]
     far_away = np.array([[1, 0, 1000.0], [0, 1, 0], [0, 0, 1]])  # every sample lands outside the image
-    cost = cost_volume_fast(ref_n, meas_n, [np.stack([far_away, far_away])])
+    cost = cost_volume_fast(ref_n, meas_n, [np.stack([far_away, far_away])])  # two planes
+    assert cost.shape == (2, 8, 8)
     np.testing.assert_allclose(cost, 3.0)  # |0 - 1| summed over three channels
 
 

@@ -100,3 +100,17 @@ def test_intrinsics_and_rigid_transform_checks() -> None:
     bad_row = T.copy()
     bad_row[3, 0] = 0.5
     assert not is_rigid(bad_row)
+
+
+def test_plane_step_of_a_sideways_baseline_is_baseline_times_focal_times_plane_spacing() -> None:
+    K = g.make_K(300.0, 300.0, 160.0, 128.0)
+    inv = g.inverse_depth_planes(64, 0.5, 50.0)
+    meas_T_ref = np.eye(4)
+    meas_T_ref[0, 3] = -0.2  # the measurement camera 20 cm to the right: disparity = f b / d
+    homs = g.plane_homographies(K, K, meas_T_ref, inv)
+    step = g.plane_step_px([homs], 320, 256)
+    assert step.shape == (63,)
+    np.testing.assert_allclose(step, 300.0 * 0.2 * (inv[1] - inv[0]), rtol=1e-9)
+    # the largest motion over the frames given; none without motion
+    np.testing.assert_allclose(g.plane_step_px([homs, g.plane_homographies(K, K, np.eye(4), inv)], 320, 256), step)
+    assert not g.plane_step_px([g.plane_homographies(K, K, np.eye(4), inv)], 320, 256).any()

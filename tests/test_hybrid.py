@@ -91,6 +91,30 @@ def test_hybrid_coarse_window_is_checked_recorded_and_runs(tiny_weights) -> None
     assert not np.array_equal(out, Predictor(hybrid_coarse=0, **kw).predict(*scene))
 
 
+def test_hybrid_sub_plane_step_is_checked_recorded_and_switchable() -> None:
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import HYBRID_RULE, Hybrid
+
+    for bad in (-1.0, float("nan"), "2"):
+        with pytest.raises(MvdepthError, match="sub-plane"):
+            Hybrid(sub_px=bad)
+    assert Hybrid().tier(0.0).sub_px == HYBRID_RULE[0].sub_px
+    assert Hybrid(sub_px=1).tier(0.0).sub_px == 1.0 and Hybrid(sub_px=0).tier(0.0).sub_px is None
+    assert [t["sub_px"] for t in Hybrid().info()["hybrid_rule"]["tiers"]] == [t.sub_px for t in HYBRID_RULE]
+    assert Hybrid().info()["hybrid_sub_px"] == "auto" and Hybrid(sub_px=1.5).info()["hybrid_sub_px"] == 1.5
+
+
+def test_hybrid_adds_labels_between_planes_only_where_they_are_far_apart(tiny_weights) -> None:
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(128, 64), hybrid_size=(128, 64), threads=1,
+              hybrid_window=3, hybrid_band=None, hybrid_coarse=0)
+    near = plane_scene(2.0, height=64, width=128, baseline_m=0.1)  # ~0.5 px between planes
+    wide = plane_scene(2.9, height=64, width=128, baseline_m=1.0, n_meas=1)  # ~3.2 px
+    for scene, differs in ((near, False), (wide, True)):
+        out = {s: Predictor(hybrid_sub_px=s, **kw).predict(*scene) for s in (0, 2.0)}
+        assert np.array_equal(out[0], out[2.0]) != differs
+    assert Predictor(hybrid_sub_px=1.5, **kw).hybrid_info()["hybrid_sub_px"] == 1.5
+
+
 def test_hybrid_cost_is_checked_and_recorded() -> None:
     from mvdepth_cli.errors import MvdepthError
     from mvdepth_cli.methods import HYBRID_COSTS, HYBRID_RULE, Hybrid

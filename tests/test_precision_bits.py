@@ -155,3 +155,25 @@ def test_train_accepts_a_clean_share(tmp_path) -> None:
 
     result = CliRunner().invoke(cli, ["train", "--help"])
     assert "--synthetic-clean" in result.output
+
+
+def test_wide_share_of_a_synthetic_source_gives_three_times_the_baselines_of_the_same_scenes() -> None:
+    from mvdepth_cli.training.sources import WIDE_BASELINE_SCALE
+
+    src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), wide_share=0.3)
+    flags = [src.is_wide(i) for i in range(400)]
+    assert 0.2 < np.mean(flags) < 0.4 and flags == [src.is_wide(i) for i in range(400)]
+    assert flags != [src.is_clean(i) for i in range(400)]  # its own draw, not the clean one's
+    plain = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1))
+    ratios = []
+    for i in [k for k, f in enumerate(flags) if f][:6]:
+        a, b = plain(i), src(i)
+        np.testing.assert_allclose(a.world_T_ref, b.world_T_ref)  # the same scene and reference camera
+        base = [np.linalg.norm(s.world_T_meas[0][:3, 3] - s.world_T_ref[:3, 3]) for s in (a, b)]
+        ratios.append(base[1] / base[0])
+    # the same draws, each baseline x 3, unless the wider camera left the scene and another was drawn
+    assert np.median(ratios) == pytest.approx(WIDE_BASELINE_SCALE, rel=1e-6)
+    with pytest.raises(ValueError, match="wide_share"):
+        SyntheticSource(48, 64, wide_share=-0.1)
+    with pytest.raises(ValueError, match="baseline_scale"):
+        SceneGenerator(height=48, width=64, baseline_scale=0.0)

@@ -206,3 +206,50 @@ def test_select_in_window_with_a_band_keeps_the_prior_where_the_minimum_is_far_f
     np.testing.assert_allclose(refine.select_in_window(total, lo, PLANES, prior)[0], [PLANES[5], PLANES[25]], rtol=1e-6)
     with pytest.raises(ValueError, match="band"):
         refine.select_in_window(total, lo, PLANES, prior, band=-1.0)
+
+
+def test_subdivided_planes_are_uniform_between_the_planes_with_exact_homographies() -> None:
+    _, homs = _views()
+    fine, fine_homs = refine.subdivided_planes(PLANES, homs, 4)
+    assert fine.shape == (63 * 4 + 1,) and fine.dtype == PLANES.dtype
+    np.testing.assert_allclose(fine[::4], PLANES, rtol=1e-12)
+    np.testing.assert_allclose(np.diff(fine), (PLANES[1] - PLANES[0]) / 4, rtol=1e-9)
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=40, width=56)
+    for H, T in zip(fine_homs, poses):  # the homographies of the planes at those inverse depths
+        np.testing.assert_allclose(H, geometry.plane_homographies(K, K, geometry.relative_pose(world_T_ref, T), fine),
+                                   rtol=1e-9, atol=1e-9)
+    same, same_homs = refine.subdivided_planes(PLANES, homs, 1)
+    assert same is PLANES and all(a is b for a, b in zip(same_homs, homs))
+    with pytest.raises(ValueError, match="label"):
+        refine.subdivided_planes(PLANES, homs, 0)
+
+
+def test_labels_per_plane_keep_neighbouring_labels_within_the_step_and_the_kernel() -> None:
+    K = geometry.make_K(300.0, 300.0, 160.0, 128.0)
+    meas_T_ref = np.eye(4)
+    meas_T_ref[0, 3] = -0.2
+    homs = [geometry.plane_homographies(K, K, meas_T_ref, PLANES)]  # 1.886 px between planes
+    prior = np.full((256, 320), 0.5, np.float32)
+    assert [refine.labels_per_plane(prior, PLANES, homs, s, 3) for s in (2.0, 1.0, 0.5, 0.1)] == [1, 2, 4, 5]
+    assert refine.labels_per_plane(prior, PLANES, homs, 0.1, 7) == 2  # +-7 planes: at most +-15 labels
+    assert refine.labels_per_plane(prior, PLANES, homs, 0.1, 63) == 1
+    with pytest.raises(ValueError, match="sub-plane"):
+        refine.labels_per_plane(prior, PLANES, homs, 0.0, 3)
+
+
+@pytest.mark.usefixtures("backend")
+def test_labels_between_planes_find_a_plane_between_two_planes_far_apart_in_the_images() -> None:
+    depth = 1.0 / (0.5 * (PLANES[10] + PLANES[11]))  # midway between two planes, 2.9 m
+    ref, meas, K, world_T_ref, poses = plane_scene(depth, height=64, width=128, baseline_m=1.0, n_meas=1)
+    imgs = [cost_volume.normalize_image(im) for im in [ref, *meas]]
+    homs = [geometry.plane_homographies(K, K, geometry.relative_pose(world_T_ref, T), PLANES) for T in poses]
+    assert geometry.plane_step_px(homs, 128, 64).min() > 3.0  # texture skipped between planes
+    prior = np.full((64, 128), PLANES[9], np.float32)
+    err = {}
+    for sub_px in (None, 1.0, 10.0):
+        out = refine.hybrid_refine(imgs[0], imgs[1:], homs, PLANES, prior, 0.25, window=3, threads=1, sub_px=sub_px)
+        err[sub_px] = np.median(np.abs(out[8:-8] * depth - 1.0))
+        if sub_px == 10.0:  # planes within 10 px: no labels between them
+            np.testing.assert_array_equal(out, refine.hybrid_refine(imgs[0], imgs[1:], homs, PLANES, prior, 0.25,
+                                                                    window=3, threads=1))
+    assert err[1.0] < 0.005 < 0.02 < err[None]

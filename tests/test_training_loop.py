@@ -178,12 +178,13 @@ def test_init_from_an_unfactored_checkpoint_factors_it_and_trains(tmp_path):
     small = tmp_path / "small"
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(small), "--iterations", "2", "--val-every", "2",
                                  "--checkpoint-every", "2", "--init", str(base / "last.safetensors"),
-                                 "--cost-rank", "8", "--synthetic-clean", "0.5"], catch_exceptions=False)
+                                 "--cost-rank", "8", "--synthetic-clean", "0.5", "--synthetic-wide", "0.25"],
+                            catch_exceptions=False)
     assert r.exit_code == 0, r.output
     model, settings = load_model(small / "last.safetensors")
     assert settings.cost_rank == 8 and model.cost_reduce.weight.shape == (8, 64, 1, 1)
     config = json.loads((small / "config.json").read_text())
-    assert config["cost_rank"] == 8 and config["synthetic_clean"] == 0.5
+    assert config["cost_rank"] == 8 and config["synthetic_clean"] == 0.5 and config["synthetic_wide"] == 0.25
     # a factored checkpoint is not unfactored
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(tmp_path / "back"), "--iterations", "1",
                                  "--init", str(small / "last.safetensors")])

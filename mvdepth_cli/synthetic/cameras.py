@@ -100,15 +100,17 @@ def reference_pose(rng: np.random.Generator, scene: Scene, probe: Probe, tries: 
 
 
 def measurement_poses(
-    rng: np.random.Generator, scene: Scene, world_T_ref: np.ndarray, median_depth_m: float, n: int
+    rng: np.random.Generator, scene: Scene, world_T_ref: np.ndarray, median_depth_m: float, n: int,
+    baseline_scale: float = 1.0,
 ) -> list[np.ndarray]:
-    """n poses near the reference: baselines mostly 5-30 cm (2-50 cm), rotations <= 20 degrees."""
+    """n poses near the reference: baselines mostly 5-30 cm (2-50 cm), rotations <= 20 degrees;
+    `baseline_scale` multiplies every baseline (wide-baseline rigs: large image motion per plane)."""
     R_ref, eye_ref = world_T_ref[:3, :3], world_T_ref[:3, 3]
     target0 = eye_ref + R_ref[:, 2] * min(median_depth_m, 8.0)
     poses: list[np.ndarray] = []
     while len(poses) < n:
         for _ in range(50):
-            baseline = float(np.clip(np.exp(rng.normal(np.log(0.13), 0.55)), *BASELINE_M))
+            baseline = float(np.clip(np.exp(rng.normal(np.log(0.13), 0.55)), *BASELINE_M)) * baseline_scale
             step_cam = rng.normal(size=3) * np.array([1.0, 0.5, 0.6])
             eye = eye_ref + R_ref @ (step_cam / np.linalg.norm(step_cam)) * baseline
             if not _eye_ok(scene, eye, 0.05):
@@ -122,7 +124,7 @@ def measurement_poses(
                 break
         else:  # pure translation always satisfies the limits
             pose = world_T_ref.copy()
-            pose[:3, 3] = eye_ref + R_ref[:, 0] * 0.1
+            pose[:3, 3] = eye_ref + R_ref[:, 0] * 0.1 * baseline_scale
             poses.append(pose)
     return poses
 

@@ -51,14 +51,16 @@ class SceneGenerator:
     and cameras (same seeds) without sensor noise, blur, vignetting or exposure change between frames:
     the photometry classical matching is at its best on. `sensor` in (0, 1) scales those effects
     (noise sigmas, blur sigma, vignetting, the between-frame gain ratios in log) for photometry
-    between the two; 1 = ordinary, and `clean` wins over it. The texture bank is built once from
+    between the two; 1 = ordinary, and `clean` wins over it. `baseline_scale` multiplies the
+    measurement frames' baselines (3: a wide-baseline rig, several pixels of image motion between
+    neighbouring planes, as in stereo benchmarks). The texture bank is built once from
     `texture_seed`; a sample depends only on (seed, settings, device).
     """
 
     def __init__(
         self, height: int = 256, width: int = 320, n_meas: tuple[int, int] = (1, 2), device: str = "cpu",
         supersample: int = 1, texture_seed: int = 0, meas_depth: bool = False, clean: bool = False,
-        sensor: float = 1.0,
+        sensor: float = 1.0, baseline_scale: float = 1.0,
     ) -> None:
         if not (1 <= n_meas[0] <= n_meas[1]):
             raise ValueError(f"n_meas must be (min, max) with 1 <= min <= max, got {n_meas}")
@@ -66,12 +68,15 @@ class SceneGenerator:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         if not 0.0 <= sensor <= 1.0:
             raise ValueError(f"sensor must be in [0, 1], got {sensor}")
+        if not (np.isfinite(baseline_scale) and baseline_scale > 0):
+            raise ValueError(f"baseline_scale must be finite and > 0, got {baseline_scale}")
         self.height, self.width, self.n_meas = height, width, n_meas
         self.device = torch.device(device)
         self.supersample = supersample
         self.meas_depth = meas_depth
         self.clean = clean
         self.sensor = sensor
+        self.baseline_scale = float(baseline_scale)
         self.bank = TextureBank(seed=texture_seed, device=self.device)
         yy = (torch.arange(height, dtype=torch.float32, device=self.device) - (height - 1) / 2) / (height / 2)
         xx = (torch.arange(width, dtype=torch.float32, device=self.device) - (width - 1) / 2) / (width / 2)
@@ -100,7 +105,7 @@ class SceneGenerator:
 
         world_T_ref, med = reference_pose(rng, scene, probe)
         n = int(rng.integers(self.n_meas[0], self.n_meas[1] + 1))
-        world_T_meas = measurement_poses(rng, scene, world_T_ref, med, n)
+        world_T_meas = measurement_poses(rng, scene, world_T_ref, med, n, self.baseline_scale)
         photo = _camera_response(rng, n + 1)
         vignette = float(rng.uniform(0.0, 0.45))
         if self.clean:  # drawn all the same, so that the scene and cameras stay those of the seed

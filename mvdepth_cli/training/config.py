@@ -34,6 +34,7 @@ class TrainConfig:
     synthetic_meas: tuple[int, int] = (1, 3)
     repeats: int = 1
     synthetic_clean: float = 0.0  # share of generated samples rendered without sensor effects
+    synthetic_wide: float = 0.0  # share of generated samples with WIDE_BASELINE_SCALE x the baselines
     cost_rank: int | None = None  # MVDepthNet(cost_rank=): planes mixed into r channels before conv1
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     progress: bool = True

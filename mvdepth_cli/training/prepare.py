@@ -52,9 +52,11 @@ def datasets(cfg: TrainConfig, settings: ModelSettings) -> tuple[SampleSet, Samp
     if cfg.synthetic <= 0:
         raise MvdepthError("no training data: give --data FOLDER and/or --synthetic N")
     n_val = max(1, int(round(cfg.synthetic * cfg.val_fraction)))
-    train = SampleSet(SyntheticSource(h, w, 0, cfg.synthetic_meas, clean_share=cfg.synthetic_clean),
+    train = SampleSet(SyntheticSource(h, w, 0, cfg.synthetic_meas, clean_share=cfg.synthetic_clean,
+                                      wide_share=cfg.synthetic_wide),
                       cfg.synthetic - n_val, scfg, cfg.seed, repeats=cfg.repeats)
-    val = SampleSet(SyntheticSource(h, w, SYNTHETIC_VAL_SEED_OFFSET, cfg.synthetic_meas, clean_share=cfg.synthetic_clean),
+    val = SampleSet(SyntheticSource(h, w, SYNTHETIC_VAL_SEED_OFFSET, cfg.synthetic_meas,
+                                    clean_share=cfg.synthetic_clean, wide_share=cfg.synthetic_wide),
                     min(n_val, cfg.val_max),
                     scfg, cfg.seed, augment=False)
     return train, val

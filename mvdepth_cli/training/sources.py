@@ -7,6 +7,7 @@ import numpy as np
 from .data import PosedSample
 
 SYNTHETIC_VAL_SEED_OFFSET = 1_000_000_000
+WIDE_BASELINE_SCALE = 3.0  # `SceneGenerator(baseline_scale=...)` of the wide share: several pixels between planes
 
 
 class SyntheticSource:
@@ -14,33 +15,43 @@ class SyntheticSource:
 
     `clean_share`: the share of indices (a seeded draw per index) rendered clean (no sensor noise,
     blur, vignetting or exposure change; `SceneGenerator(clean=True)`) and left out of photometric
-    augmentation: the samples that teach the network to use a precise cost volume. The generators
-    are built lazily so the object pickles cheaply into data-loader workers.
+    augmentation: the samples that teach the network to use a precise cost volume. `wide_share`:
+    the share of indices (another seeded draw) whose measurement frames have WIDE_BASELINE_SCALE x
+    the baselines (several pixels of image motion between neighbouring planes: stereo rigs, long
+    lenses). The generators are built lazily so the object pickles cheaply into data-loader workers.
     """
 
     def __init__(self, height: int, width: int, seed_offset: int = 0, n_meas: tuple[int, int] = (1, 3),
-                 aspect_stretch: tuple[float, float] = (0.95, 1.25), clean_share: float = 0.0) -> None:
-        if not 0.0 <= clean_share <= 1.0:
-            raise ValueError(f"clean_share must be in [0, 1], got {clean_share}")
+                 aspect_stretch: tuple[float, float] = (0.95, 1.25), clean_share: float = 0.0,
+                 wide_share: float = 0.0) -> None:
+        for name, share in (("clean_share", clean_share), ("wide_share", wide_share)):
+            if not 0.0 <= share <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {share}")
         self.height, self.width, self.seed_offset, self.n_meas = height, width, seed_offset, n_meas
-        self.aspect_stretch, self.clean_share = aspect_stretch, clean_share
-        self._gens: dict[bool, object] = {}
+        self.aspect_stretch, self.clean_share, self.wide_share = aspect_stretch, clean_share, wide_share
+        self._gens: dict[tuple[bool, bool], object] = {}
 
     def is_clean(self, index: int) -> bool:
         """Whether sample `index` is rendered clean (fixed by the index and the share)."""
         return self.clean_share > 0 and \
             float(np.random.default_rng([self.seed_offset + index, 101]).random()) < self.clean_share
 
+    def is_wide(self, index: int) -> bool:
+        """Whether sample `index` has the wide baselines (fixed by the index and the share)."""
+        return self.wide_share > 0 and \
+            float(np.random.default_rng([self.seed_offset + index, 103]).random()) < self.wide_share
+
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_gens": {}}
 
     def __call__(self, index: int) -> PosedSample:
-        clean = self.is_clean(index)
-        if clean not in self._gens:
+        clean, wide = self.is_clean(index), self.is_wide(index)
+        if (clean, wide) not in self._gens:
             from ..synthetic import SceneGenerator
 
-            self._gens[clean] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas, clean=clean)
-        s = self._gens[clean].sample(self.seed_offset + index)
+            self._gens[clean, wide] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas,
+                                                     clean=clean, baseline_scale=WIDE_BASELINE_SCALE if wide else 1.0)
+        s = self._gens[clean, wide].sample(self.seed_offset + index)
         sample = PosedSample(s.ref_rgb, list(s.meas_rgbs), s.K, [s.K] * len(s.meas_rgbs), s.world_T_ref,
                              list(s.world_T_meas), s.depth_m, clean)
         stretch = float(np.random.default_rng([self.seed_offset + index, 99]).uniform(*self.aspect_stretch))
