@@ -40,7 +40,7 @@ from mvdepth_cli import classical, refine
 from mvdepth_cli.methods import CONTRAST_SPREAD, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import Predictor
-from mvdepth_cli.synthetic import SceneGenerator
+from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE, SceneGenerator
 
 FIRST_SEED = 30_000_000
 # (window, P1, P2, band); windows of at most +-7 planes: a wider one costs the clean image's frame
@@ -74,7 +74,6 @@ THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
 ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (occlusions one side has no view of)
 WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (`SceneGenerator(baseline_scale=...)`)
-WIDE_BASELINE_SCALE = 3.0
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
               "clean-1-wide")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others

@@ -27,11 +27,10 @@ import torch
 
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import DEFAULT_METHOD, Predictor
-from mvdepth_cli.synthetic import SceneGenerator
+from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE, SceneGenerator
 
 FIRST_SEED = 20_000_000
 KINDS = ("ordinary", "clean", "ordinary-wide", "clean-wide")  # -wide: three times the baselines
-WIDE_BASELINE_SCALE = 3.0
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp")
 
 

@@ -158,7 +158,7 @@ def test_train_accepts_a_clean_share(tmp_path) -> None:
 
 
 def test_wide_share_of_a_synthetic_source_gives_three_times_the_baselines_of_the_same_scenes() -> None:
-    from mvdepth_cli.training.sources import WIDE_BASELINE_SCALE
+    from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE
 
     src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), wide_share=0.3)
     flags = [src.is_wide(i) for i in range(400)]

@@ -1,4 +1,5 @@
 """Procedural posed RGB-D training scenes (torch, vectorised, seeded): `SceneGenerator(...).sample(seed)`."""
+from mvdepth_cli.synthetic.cameras import WIDE_BASELINE_SCALE
 from mvdepth_cli.synthetic.generator import SceneGenerator, SyntheticSample
 
-__all__ = ["SceneGenerator", "SyntheticSample"]
+__all__ = ["SceneGenerator", "SyntheticSample", "WIDE_BASELINE_SCALE"]

@@ -14,6 +14,9 @@ from mvdepth_cli.synthetic.scenes import Scene, rot_axis_angle
 
 HFOV_DEG = (45.0, 90.0)
 BASELINE_M = (0.02, 0.5)
+# `SceneGenerator(baseline_scale=...)` of the wide-baseline kinds and training share: neighbouring
+# planes several pixels apart in the images, as stereo rigs and long lenses give
+WIDE_BASELINE_SCALE = 3.0
 MAX_ROT_DEG = 20.0
 MIN_DEPTH_M, MAX_DEPTH_M = 0.5, 50.0
 

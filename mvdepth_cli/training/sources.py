@@ -4,10 +4,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..synthetic.cameras import WIDE_BASELINE_SCALE
 from .data import PosedSample
 
 SYNTHETIC_VAL_SEED_OFFSET = 1_000_000_000
-WIDE_BASELINE_SCALE = 3.0  # `SceneGenerator(baseline_scale=...)` of the wide share: several pixels between planes
 
 
 class SyntheticSource:
