@@ -70,6 +70,15 @@ SMOOTH = [(3, 2.0, 16.0, None, "contrast", 15, 3.0), (3, 2.0, 32.0, None, "contr
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
                  (7, 1.0, 4.0, 0.3), (5, 0.5, 2.0, 0.3), (5, 1.0, 4.0, 0.3)]
+# flag -> (candidates it adds, its help), in the order they join CANDIDATES
+OPTIONAL_CANDIDATES = {
+    "low-penalties": (LOW_PENALTIES, "also the candidates of lower P1 / P2 (`LOW_PENALTIES`; an experiment)"),
+    "contrast": (CONTRAST, "also the candidates matching contrast-normalised images (`CONTRAST`)"),
+    "wide": (WIDE, "also wider windows over contrast and SGM over the whole contrast volume (`WIDE`)"),
+    "coarse": (COARSE, "also coarse-to-fine candidates over contrast (`COARSE`)"),
+    "sub": (SUB, "also the coarse-to-fine rule with labels between planes (`SUB`)"),
+    "smooth": (SMOOTH, "also that rule with higher penalties (`SMOOTH`), for tiers of noisier images"),
+}
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
 ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (occlusions one side has no view of)
@@ -230,22 +239,11 @@ def main() -> None:
                              "redone), the missing kinds run and added to it.")
     parser.add_argument("--kinds", default=",".join(KINDS),
                         help=f"comma-separated kinds (default: the choice's six; more: {', '.join(MORE_KINDS)})")
-    parser.add_argument("--low-penalties", action="store_true",
-                        help="also the candidates of lower P1 / P2 (`LOW_PENALTIES`; an experiment)")
-    parser.add_argument("--coarse", action="store_true",
-                        help="also coarse-to-fine candidates over contrast (`COARSE`)")
-    parser.add_argument("--wide", action="store_true",
-                        help="also wider windows over contrast and SGM over the whole contrast volume (`WIDE`)")
-    parser.add_argument("--smooth", action="store_true",
-                        help="also that rule with higher penalties (`SMOOTH`), for tiers of noisier images")
-    parser.add_argument("--sub", action="store_true",
-                        help="also the coarse-to-fine rule with labels between planes (`SUB`)")
-    parser.add_argument("--contrast", action="store_true",
-                        help="also the candidates matching contrast-normalised images (`CONTRAST`)")
+    for flag, (_, help_text) in OPTIONAL_CANDIDATES.items():
+        parser.add_argument(f"--{flag}", action="store_true", help=help_text)
     args = parser.parse_args()
-    candidates = CANDIDATES + (LOW_PENALTIES if args.low_penalties else []) + (CONTRAST if args.contrast else []) \
-        + (WIDE if args.wide else []) + (COARSE if args.coarse else []) + (SUB if args.sub else []) \
-        + (SMOOTH if args.smooth else [])
+    candidates = CANDIDATES + [c for flag, (more, _) in OPTIONAL_CANDIDATES.items()
+                               if getattr(args, flag.replace("-", "_")) for c in more]
     kinds = tuple(args.kinds.split(","))
     if unknown := set(kinds) - set(KINDS + MORE_KINDS):
         parser.error(f"unknown kinds: {sorted(unknown)}")

@@ -49,10 +49,13 @@ def subdivided_planes(inv_depths_d: np.ndarray, homs_list_d33: Sequence[np.ndarr
     t_f = np.arange((len(inv) - 1) * n + 1) / n
     i0 = np.minimum(np.floor(t_f).astype(np.intp), len(inv) - 2)
     frac = t_f - i0
-    fine = inv[i0] * (1.0 - frac) + inv[i0 + 1] * frac
-    homs = [np.asarray(H, np.float64)[i0] * (1.0 - frac)[:, None, None] + np.asarray(H, np.float64)[i0 + 1]
-            * frac[:, None, None] for H in homs_list_d33]
-    return fine.astype(np.asarray(inv_depths_d).dtype), homs
+
+    def between(per_plane: np.ndarray) -> np.ndarray:  # (D, ...) -> ((D - 1) n + 1, ...), linear in t
+        a = np.asarray(per_plane, np.float64)
+        w = frac.reshape(-1, *([1] * (a.ndim - 1)))
+        return a[i0] * (1.0 - w) + a[i0 + 1] * w
+
+    return between(inv).astype(np.asarray(inv_depths_d).dtype), [between(H) for H in homs_list_d33]
 
 
 def labels_per_plane(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, homs_list_d33: Sequence[np.ndarray],
