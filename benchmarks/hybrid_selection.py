@@ -16,7 +16,9 @@ image the rules "candidate A where the residual of the network's cost volume
 (`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", each tier
 more cautious than the one before (a narrower window, or the same with higher penalties). A
 candidate: window (planes either side of the network's estimate), P1 and P2 (x the cost spread)
-and band (the network's value kept where the refined one is more than band x it away; - = none).
+and band (the network's value kept where the refined one is more than band x it away; - = none);
+`fill=t r k`: then the pixels no measurement frame sees (z-buffer tolerance t) filled from the k-th
+farthest of their 8 paths' nearest seen pixels (`occlusion.fill_unseen`).
 The rule of choice, fixed before:
 no worse than the network alone on any of L1-rel, L1-inv and C.P. on any kind, then the highest
 mean C.P. of the kinds. Prints the table (best first) and writes JSON.
@@ -36,7 +38,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvdepth_cli import classical, refine
+from mvdepth_cli import classical, occlusion, refine
 from mvdepth_cli.methods import CONTRAST_SPREAD, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import Predictor
@@ -66,6 +68,10 @@ SUB = [(3, 2.0, 8.0, None, "contrast", 15, 1.0), (3, 2.0, 8.0, None, "contrast",
 # `--smooth` adds these: that rule with more smoothing, for tiers of noisier images (higher residuals)
 SMOOTH = [(3, 2.0, 16.0, None, "contrast", 15, 3.0), (3, 2.0, 32.0, None, "contrast", 15, 3.0),
           (3, 4.0, 32.0, None, "contrast", 15, 3.0)]
+# `--fill` adds these: that rule, then the pixels no measurement frame sees at their refined depth
+# filled from the farther surface beside them (`occlusion.fill_unseen`; the eighth entry: the
+# z-buffer's tolerance, the ninth: the rank among 8 paths' values, 0 = the farthest)
+FILL = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, tol, rank) for tol in (0.02, 0.05, 0.1) for rank in (0, 1, 2)]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
@@ -78,6 +84,7 @@ OPTIONAL_CANDIDATES = {
     "coarse": (COARSE, "also coarse-to-fine candidates over contrast (`COARSE`)"),
     "sub": (SUB, "also the coarse-to-fine rule with labels between planes (`SUB`)"),
     "smooth": (SMOOTH, "also that rule with higher penalties (`SMOOTH`), for tiers of noisier images"),
+    "fill": (FILL, "also that rule with the fill of pixels no measurement frame sees (`FILL`)"),
 }
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
@@ -102,10 +109,10 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple
 
 
 def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0,
-                   sub_px: float | None = None) -> str:
+                   sub_px: float | None = None, fill_tol: float | None = None, fill_rank: int = 1) -> str:
     return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}" + \
         ("" if cost == "ad" else f"/{cost}") + (f"/coarse={coarse}" if coarse else "") + \
-        (f"/sub={sub_px:g}px" if sub_px else "")
+        (f"/sub={sub_px:g}px" if sub_px else "") + ("" if fill_tol is None else f"/fill={fill_tol:g}r{fill_rank}")
 KEYS = ("l1_rel", "l1_inv", "cp")
 # the rules shipped before (printed whatever their rank): over the network's costs, then over contrast
 PREVIOUS = ("w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 "
@@ -149,10 +156,14 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
             small, small_homs = sgm.views([s.ref_rgb, *s.meas_rgbs], [s.K] * (1 + len(meas_T)),
                                           [s.world_T_ref, *meas_T], 160, 128, "pixel")
             small = matched_images(small, "contrast")
+        refined: dict[tuple, np.ndarray] = {}  # a refinement, by its first seven entries: fills share it
         for window, p1, p2, band, *more in candidates:
-            cost, coarse, sub_px = (more + ["ad", 0, None][len(more):])[:3]
+            cost, coarse, sub_px, fill_tol, fill_rank = (more + ["ad", 0, None, None, 1][len(more):])[:5]
             ad = cost == "ad"
-            if coarse:
+            key = (window, p1, p2, band, cost, coarse, sub_px)
+            if key in refined:
+                out = refined[key]
+            elif coarse:
                 out = refine.hybrid_refine_coarse_to_fine(
                     (contrast_imgs[0], contrast_imgs[1:], homs), (small[0], small[1:], small_homs), sgm.inv_depths,
                     prior, CONTRAST_SPREAD, coarse, window, p1, p2, band=band, sub_px=sub_px)
@@ -160,7 +171,11 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
                 out = refine.hybrid_refine(*((imgs[0], imgs[1:]) if ad else (contrast_imgs[0], contrast_imgs[1:])),
                                            homs, sgm.inv_depths, prior, spread if ad else CONTRAST_SPREAD, window, p1,
                                            p2, band=band)
-            row[candidate_name(window, p1, p2, band, cost, coarse, sub_px)] = metrics(out)
+            refined[key] = out
+            if fill_tol is not None:
+                out = occlusion.fill_unseen(out, sgm.inv_depths, homs, [img.shape[:2] for img in imgs[1:]], fill_tol,
+                                            fill_rank)
+            row[candidate_name(window, p1, p2, band, cost, coarse, sub_px, fill_tol, fill_rank)] = metrics(out)
         rows.append(row)
     return rows
 

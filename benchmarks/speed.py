@@ -147,6 +147,8 @@ PREVIOUS_CLEAN_TIER = HybridTier(0.25, 7, 8.0, 0.5, cost="ad")
 CONTRAST_W7_TIER = HybridTier(0.3, 7, 8.0, None, cost="contrast")
 # and the coarse-to-fine rule before labels between planes (the evening of 2026-12-20)
 COARSE_TIER = HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15)
+# and the rule with labels between planes, before the fill of unseen pixels (the night of 2026-12-20)
+SUB_TIER = HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0)
 
 
 def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions: list[str], gemm: dict,
@@ -163,7 +165,7 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
     # every tier of the rule forced (the scene is clean: the rule gives it the first), and the
     # previous rule's tier for clean images (refinement over the network's own costs)
     jobs += [("default", default_w, p, False, "hybrid", t) for p in precisions
-             for t in dict.fromkeys((*HYBRID_RULE, COARSE_TIER, CONTRAST_W7_TIER, PREVIOUS_CLEAN_TIER))]
+             for t in dict.fromkeys((*HYBRID_RULE, SUB_TIER, COARSE_TIER, CONTRAST_W7_TIER, PREVIOUS_CLEAN_TIER))]
     jobs += [("before", before_w, p, False, "network", None) for p in precisions]
     jobs += [("full", full_w, p, False, "network", None) for p in precisions]
     jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []

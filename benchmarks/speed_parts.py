@@ -120,9 +120,10 @@ def cost_volume_ms(scene: dict, device: str, reps: int, warmup: int) -> float:
 
 
 def tier_label(tier: HybridTier) -> str:
-    """A tier's refinement in a word: w<window>/P2=<p2>/band=<band>/<cost>[/coarse=<c>][/sub=<s>px]."""
+    """A tier's refinement in a word: w<window>/P2=<p2>/band=<band>/<cost>[/coarse=<c>][/sub=<s>px][/fill=<t>r<k>]."""
     return f"w{tier.window}/P2={tier.p2:g}/band={'-' if tier.band is None else f'{tier.band:g}'}/{tier.cost}" + \
-        (f"/coarse={tier.coarse}" if tier.coarse else "") + (f"/sub={tier.sub_px:g}px" if tier.sub_px else "")
+        (f"/coarse={tier.coarse}" if tier.coarse else "") + (f"/sub={tier.sub_px:g}px" if tier.sub_px else "") + \
+        ("" if tier.fill_tol is None else f"/fill={tier.fill_tol:g}r{tier.fill_rank}")
 
 
 def bench_model(name: str, weights: Path | None, precision: str, scene: dict, args: argparse.Namespace,
@@ -130,10 +131,11 @@ def bench_model(name: str, weights: Path | None, precision: str, scene: dict, ar
                 tier: HybridTier | None = None) -> tuple[dict, Predictor]:
     """Median cost-volume / network / refine / end-to-end times of `Predictor.predict`, FLOPs and FLOP
     bound (of the network only). tier: the hybrid with that tier's window, penalties, band, cost,
-    coarse window and sub-plane step for every image instead of the tier its rule picks for this scene."""
+    coarse window, sub-plane step and fill for every image instead of the tier its rule picks for this scene."""
     forced = {} if tier is None else dict(hybrid_window=tier.window, hybrid_p2=tier.p2, hybrid_band=tier.band,
                                           sgm_p1=tier.p1, hybrid_cost=tier.cost, hybrid_coarse=tier.coarse,
-                                          hybrid_sub_px=tier.sub_px or 0)
+                                          hybrid_sub_px=tier.sub_px or 0,
+                                          hybrid_fill=False if tier.fill_tol is None else tier.fill_tol)
     p = Predictor(weights, device=args.device, precision=precision, compile=compile, method=method, **forced)
     call = lambda: p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])  # noqa: E731
     t_first = time.perf_counter()

@@ -693,6 +693,135 @@ HOT static size_t depth_codes(const float *restrict depth, double scale, unsigne
     return unfit;
 }
 
+/* Scratch memory kept per thread between calls (grown, never shrunk): a fresh block of megabytes
+ * per call costs more in page faults (in a VM above all) than the work done in it. */
+static _Thread_local void *scratch_block[2];
+static _Thread_local size_t scratch_bytes[2];
+
+static void *scratch(int slot, size_t bytes) {
+    if (scratch_bytes[slot] < bytes) {
+        free(scratch_block[slot]);
+        scratch_block[slot] = malloc(bytes);
+        scratch_bytes[slot] = scratch_block[slot] ? bytes : 0;
+    }
+    return scratch_block[slot];
+}
+
+/* `occlusion.unseen` for one measurement frame: where each reference pixel lands at its own
+ * inverse depth (the homography affine in it: the first plane's, `first`, plus t (last - first),
+ * t = (inv - r0) / (r1 - r0); row-major 3x3 float64 each), a z-buffer of the measurement image
+ * (hm x wm, float64, each point splatted onto the 2 x 2 pixels around it), then seen[p] = 1 where
+ * p lands inside, in front of the camera, and no more than tol x its depth behind the buffer at
+ * its nearest pixel (seen is only ever set: frames accumulate). The same arithmetic, in the same
+ * order, as the numpy code. */
+HOT static int unseen_frame(const float *inv, const double *first, const double *last, double r0, double r1, int h,
+                            int w, int hm, int wm, double tol, uint8_t *seen) {
+    const size_t n = (size_t)h * w, cells = (size_t)hm * wm;
+    double *z = scratch(0, (n + cells + 2 * (size_t)w) * sizeof(double));
+    int32_t *nearest = scratch(1, n * sizeof(int32_t));
+    if (!z || !nearest) return -1;
+    double *zbuf = z + n, *u = zbuf + cells, *v = u + w, d[9];
+    for (int k = 0; k < 9; k++) d[k] = last[k] - first[k];
+    for (size_t k = 0; k < cells; k++) zbuf[k] = INFINITY;
+    for (int y = 0; y < h; y++) {
+        const float *inv_row = inv + (size_t)y * w;
+        double *z_row = z + (size_t)y * w;
+        for (int x = 0; x < w; x++) {  /* branch-free: vectorised */
+            const double rho = inv_row[x], t = (rho - r0) / (r1 - r0), xs = x, ys = y;
+            const double q0 = first[0] * xs + first[1] * ys + first[2] + t * (d[0] * xs + d[1] * ys + d[2]);
+            const double q1 = first[3] * xs + first[4] * ys + first[5] + t * (d[3] * xs + d[4] * ys + d[5]);
+            const double q2 = first[6] * xs + first[7] * ys + first[8] + t * (d[6] * xs + d[7] * ys + d[8]);
+            u[x] = q0 / q2;
+            v[x] = q1 / q2;
+            z_row[x] = q2 / rho;
+        }
+        for (int x = 0; x < w; x++) {
+            const size_t i = (size_t)y * w + x;
+            nearest[i] = -1;
+            if (!(inv_row[x] > 0 && z[i] > 0 && u[x] > -0.5 && u[x] < wm - 0.5 && v[x] > -0.5 && v[x] < hm - 0.5))
+                continue;
+            const int x0 = (int)floor(u[x]), y0 = (int)floor(v[x]);
+            for (int dy = 0; dy < 2; dy++) {
+                const int yy = y0 + dy < 0 ? 0 : (y0 + dy > hm - 1 ? hm - 1 : y0 + dy);
+                for (int dx = 0; dx < 2; dx++) {
+                    const int xx = x0 + dx < 0 ? 0 : (x0 + dx > wm - 1 ? wm - 1 : x0 + dx);
+                    double *b = &zbuf[(size_t)yy * wm + xx];
+                    if (z[i] < *b) *b = z[i];
+                }
+            }
+            int xr = (int)rint(u[x]), yr = (int)rint(v[x]);  /* as numpy's rint: half to even */
+            xr = xr < 0 ? 0 : (xr > wm - 1 ? wm - 1 : xr);
+            yr = yr < 0 ? 0 : (yr > hm - 1 ? hm - 1 : yr);
+            nearest[i] = yr * wm + xr;
+        }
+    }
+    for (size_t i = 0; i < n; i++)
+        if (nearest[i] >= 0 && z[i] <= zbuf[nearest[i]] * (1.0 + tol)) seen[i] = 1;
+    return 0;
+}
+
+static inline void order2(float *a, float *b) {
+    const float lo = *b < *a ? *b : *a, hi = *b < *a ? *a : *b;
+    *a = lo;
+    *b = hi;
+}
+
+/* `occlusion.fill_from_background`: along 8 paths (left, up, up-left, up-right in a forward raster
+ * pass; right, down, down-right, down-left in a backward one) the inverse depth of the nearest
+ * unmasked pixel (two rows of 4 paths' values per pass; the masked pixels' own 8 values kept in
+ * raster order of the masked pixels), then each masked pixel takes the rank-th lowest of its finite
+ * ones (the lowest where fewer; a sorting network), and stays where none. out holds inv on entry. */
+HOT static int fill_background(const float *inv, const uint8_t *mask, float *out, int h, int w, int rank) {
+    size_t holes = 0;
+    for (size_t i = 0; i < (size_t)h * w; i++) holes += mask[i] != 0;
+    float *found = scratch(0, (holes * 8 + 8 * (size_t)(w + 2)) * sizeof(float));
+    if (!found) return -1;
+    /* rows[r] (r = 0 previous, 1 current): w + 2 entries of 4 values, entry x + 1 for column x,
+     * entries 0 and w + 1 outside the image (infinite) */
+    float *rows[2] = {found + holes * 8, found + holes * 8 + 4 * (size_t)(w + 2)};
+    static const int dx_fwd[4] = {-1, 0, -1, 1}, dy_fwd[4] = {0, -1, -1, -1};
+    for (int pass = 0; pass < 2; pass++) {
+        for (size_t k = 0; k < 8 * (size_t)(w + 2); k++) rows[0][k] = INFINITY;  /* both rows */
+        size_t hole = pass ? holes : 0;
+        for (int row = 0; row < h; row++) {
+            const int y = pass ? h - 1 - row : row;
+            float *cur = rows[1], *prev = rows[0];
+            for (int col = 0; col < w; col++) {
+                const int x = pass ? w - 1 - col : col;
+                const size_t i = (size_t)y * w + x;
+                float *c = cur + 4 * (size_t)(x + 1);
+                if (!mask[i]) {
+                    c[0] = c[1] = c[2] = c[3] = inv[i];
+                    continue;
+                }
+                for (int k = 0; k < 4; k++) {  /* backward: every offset mirrored */
+                    const int px = x + (pass ? -dx_fwd[k] : dx_fwd[k]);
+                    c[k] = dy_fwd[k] == 0 ? cur[4 * (size_t)(px + 1) + k] : prev[4 * (size_t)(px + 1) + k];
+                }
+                const size_t at = pass ? --hole : hole++;
+                memcpy(found + at * 8 + 4 * pass, c, 4 * sizeof(float));
+            }
+            rows[0] = cur;
+            rows[1] = prev;
+        }
+    }
+    size_t at = 0;
+    for (size_t i = 0; i < (size_t)h * w; i++) {
+        if (!mask[i]) continue;
+        float *v = found + 8 * at++;
+        int count = 0;
+        for (int k = 0; k < 8; k++) count += isfinite(v[k]) != 0;
+        /* Batcher's odd-even merge sort of 8 (19 comparators) */
+        static const int net[19][2] = {{0, 1}, {2, 3}, {4, 5}, {6, 7}, {0, 2}, {1, 3}, {4, 6}, {5, 7}, {1, 2},
+                                       {5, 6}, {0, 4}, {1, 5}, {2, 6}, {3, 7}, {2, 4}, {3, 5}, {1, 2}, {3, 4},
+                                       {5, 6}};
+        for (int k = 0; k < 19; k++) order2(&v[net[k][0]], &v[net[k][1]]);
+        const float pick = count > rank ? v[rank] : v[0];
+        if (isfinite(pick)) out[i] = pick;
+    }
+    return 0;
+}
+
 /* The sums `metrics.depth_metrics` needs, over pixels with min < g < max (finite) and finite
  * d > 0: out = n_gt, n, sum rel, sum rel / d, sum z, sum z^2, count rel < cp, sum rel |d - g|,
  * sum (d - g)^2, count max(d/g, g/d) < delta^k (k = 1, 2, 3); rel = |d - g| / g, z = log(d / g).
@@ -1086,6 +1215,55 @@ static PyObject *py_metric_sums(PyObject *self, PyObject *args) {
                          out[9], out[10], out[11]);
 }
 
+static PyObject *py_unseen_frame(PyObject *self, PyObject *args) {
+    Py_buffer inv, first, last, seen;
+    double r0, r1, tol;
+    int h, w, hm, wm;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*ddiiiidw*", &inv, &first, &last, &r0, &r1, &h, &w, &hm, &wm, &tol, &seen))
+        return NULL;
+    int rc = 0;
+    if (h < 1 || w < 1 || hm < 1 || wm < 1 || r1 == r0) {
+        PyErr_SetString(PyExc_ValueError, "unseen_frame: bad sizes or planes");
+        rc = -2;
+    } else if (check_len(&inv, (size_t)h * w, 4, "inv") || check_len(&first, 9, 8, "first") ||
+               check_len(&last, 9, 8, "last") || check_len(&seen, (size_t)h * w, 1, "seen")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        rc = unseen_frame(inv.buf, first.buf, last.buf, r0, r1, h, w, hm, wm, tol, seen.buf);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&inv);
+    PyBuffer_Release(&first);
+    PyBuffer_Release(&last);
+    PyBuffer_Release(&seen);
+    return result(rc);
+}
+
+static PyObject *py_fill_background(PyObject *self, PyObject *args) {
+    Py_buffer inv, mask, out;
+    int h, w, rank;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*w*iii", &inv, &mask, &out, &h, &w, &rank)) return NULL;
+    int rc = 0;
+    if (h < 1 || w < 1 || rank < 0 || rank > 7) {
+        PyErr_SetString(PyExc_ValueError, "fill_background: bad sizes or rank");
+        rc = -2;
+    } else if (check_len(&inv, (size_t)h * w, 4, "inv") || check_len(&mask, (size_t)h * w, 1, "mask") ||
+               check_len(&out, (size_t)h * w, 4, "out")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        rc = fill_background(inv.buf, mask.buf, out.buf, h, w, rank);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&inv);
+    PyBuffer_Release(&mask);
+    PyBuffer_Release(&out);
+    return result(rc);
+}
+
 static PyMethodDef methods[] = {
     {"sgm_pass", py_sgm_pass, METH_VARARGS,
      "sgm_pass(cost, total, h, w, d, e, p1, p2, backward, mask, accumulate): one raster pass of up to 4 SGM paths"},
@@ -1105,6 +1283,10 @@ static PyMethodDef methods[] = {
     {"depth_codes", py_depth_codes, METH_VARARGS, "depth_codes(depth, code, n, scale) -> unfit: uint16 depth codes"},
     {"metric_sums", py_metric_sums, METH_VARARGS,
      "metric_sums(pred, gt, h, w, min, max, cp, delta) -> 12 sums of depth_metrics"},
+    {"unseen_frame", py_unseen_frame, METH_VARARGS,
+     "unseen_frame(inv, first, last, r0, r1, h, w, hm, wm, tol, seen): z-buffer visibility in one frame"},
+    {"fill_background", py_fill_background, METH_VARARGS,
+     "fill_background(inv, mask, out, h, w, rank): masked pixels from the rank-th lowest of 8 paths"},
     {NULL, NULL, 0, NULL},
 };
 

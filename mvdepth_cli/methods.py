@@ -37,7 +37,11 @@ class HybridTier:
     band against the network's estimate); 0: one refinement. `sub_px`: in the (last) refinement,
     labels between neighbouring planes where those are more than sub_px pixels apart in the
     measurement images (`refine.labels_per_plane`: wide baselines, long focal lengths); None: the
-    planes only."""
+    planes only. `fill_tol`: after the refinement, the pixels no measurement frame sees at their
+    refined depth (outside its image, or hidden by more than fill_tol x the depth:
+    `occlusion.unseen`) take the inverse depth of the farther surface beside them
+    (`occlusion.fill_from_background`, the `fill_rank`-th lowest of 8 paths' nearest seen pixels);
+    None: no fill."""
 
     below: float
     window: int
@@ -47,13 +51,17 @@ class HybridTier:
     cost: str = "ad"
     coarse: int = 0
     sub_px: float | None = None
+    fill_tol: float | None = None
+    fill_rank: int = 1
 
 
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under); chosen on
 # generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py): one tier for every image,
 # +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images, with labels
-# between planes that are more than 3 px apart in the images (wide baselines)
-HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0),)
+# between planes that are more than 3 px apart in the images (wide baselines), then the pixels no
+# measurement frame sees (z-buffer tolerance 2 %) filled from the second-farthest of 8 paths
+HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0, fill_tol=0.02,
+                          fill_rank=1),)
 HYBRID_COSTS = ("ad", "contrast")
 CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
@@ -124,7 +132,9 @@ class Hybrid(Network):
     refined one is more than band x it away (None: no band); cost: what the refinement matches
     (`HybridTier.cost`; None: the tier's); coarse: the window of a first refinement at half the
     size (`HybridTier.coarse`; None: the tier's, 0: none); sub_px: the largest image motion between
-    labels before labels are added between planes (`HybridTier.sub_px`; None: the tier's, 0: never)."""
+    labels before labels are added between planes (`HybridTier.sub_px`; None: the tier's, 0: never);
+    fill: the tolerance of the fill of unseen pixels (`HybridTier.fill_tol`; None: the tier's,
+    False: no fill)."""
 
     window: int | None = None
     p2: float | None = None
@@ -134,11 +144,13 @@ class Hybrid(Network):
     cost: str | None = None
     coarse: int | None = None
     sub_px: float | None = None
+    fill: float | bool | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
                                          "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost",
-                                         "hybrid_coarse": "coarse", "hybrid_sub_px": "sub_px"}
+                                         "hybrid_coarse": "coarse", "hybrid_sub_px": "sub_px",
+                                         "hybrid_fill": "fill"}
 
     def __post_init__(self) -> None:
         if self.window is not None and (int(self.window) != self.window or self.window < 0):
@@ -157,6 +169,9 @@ class Hybrid(Network):
         if self.sub_px is not None and (isinstance(self.sub_px, str) or not (np.isfinite(self.sub_px)
                                                                             and self.sub_px >= 0)):
             raise MvdepthError(f"hybrid sub-plane step must be finite and >= 0 pixels (0: none), got {self.sub_px!r}")
+        if self.fill is not None and self.fill is not False and (
+                isinstance(self.fill, (str, bool)) or not (np.isfinite(self.fill) and self.fill >= 0)):
+            raise MvdepthError(f"hybrid fill tolerance must be finite and >= 0, None or False, got {self.fill!r}")
         size = (int(self.size[0]), int(self.size[1]))
         if min(size) < 1:
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
@@ -165,19 +180,23 @@ class Hybrid(Network):
         self.p1 = None if self.p1 is None else float(self.p1)
         self.coarse = None if self.coarse is None else int(self.coarse)
         self.sub_px = None if self.sub_px is None else float(self.sub_px)
+        self.fill = self.fill if self.fill is None or self.fill is False else float(self.fill)
         self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
     def tier(self, residual: float) -> HybridTier:
         """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
         (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band` / `cost` / `coarse` /
-        `sub_px`, where given, instead (sub_px 0: None, no labels between planes)."""
+        `sub_px` / `fill`, where given, instead (sub_px 0: None, no labels between planes; fill False:
+        fill_tol None, no fill)."""
         rule = next(t for t in HYBRID_RULE if residual < t.below)
         sub_px = rule.sub_px if self.sub_px is None else (self.sub_px or None)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
                           rule.p2 if self.p2 is None else self.p2, rule.band if self.band == "auto" else self.band,
                           rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost,
-                          rule.coarse if self.coarse is None else self.coarse, sub_px)
+                          rule.coarse if self.coarse is None else self.coarse, sub_px,
+                          rule.fill_tol if self.fill is None else (None if self.fill is False else self.fill),
+                          rule.fill_rank)
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -190,7 +209,8 @@ class Hybrid(Network):
         `refine.hybrid_refine` (coarse to fine where the tier says) over the tier's cost, its
         penalties scaled by the spread of `cost_dhw` (the network's volume; "ad") or by 1
         ("contrast": the images' unit of local contrast), with labels between planes further apart
-        than the tier's sub_px in the images."""
+        than the tier's sub_px in the images; then the fill of the pixels no measurement image sees
+        (`occlusion.fill_unseen`) where the tier has a fill_tol."""
         from . import classical, refine  # noqa: PLC0415
 
         w, h = self.size
@@ -217,16 +237,24 @@ class Hybrid(Network):
         imgs, homs = views(w, h)
         if tier.coarse:
             small, small_homs = views(max(1, w // 2), max(1, h // 2))
-            return refine.hybrid_refine_coarse_to_fine((imgs[0], imgs[1:], homs), (small[0], small[1:], small_homs),
-                                                       predictor.inv_depths, prior, spread, tier.coarse, tier.window,
-                                                       tier.p1, tier.p2, band=tier.band, threads=threads,
-                                                       sub_px=tier.sub_px)
-        return refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
-                                    tier.p1, tier.p2, band=tier.band, threads=threads, sub_px=tier.sub_px)
+            out = refine.hybrid_refine_coarse_to_fine((imgs[0], imgs[1:], homs), (small[0], small[1:], small_homs),
+                                                      predictor.inv_depths, prior, spread, tier.coarse, tier.window,
+                                                      tier.p1, tier.p2, band=tier.band, threads=threads,
+                                                      sub_px=tier.sub_px)
+        else:
+            out = refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
+                                       tier.p1, tier.p2, band=tier.band, threads=threads, sub_px=tier.sub_px)
+        if tier.fill_tol is None:
+            return out
+        from . import occlusion  # noqa: PLC0415
+
+        return occlusion.fill_unseen(out, predictor.inv_depths, homs, [img.shape[:2] for img in imgs[1:]],
+                                     tier.fill_tol, tier.fill_rank, threads=threads)
 
     def info(self) -> dict[str, Any]:
         tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
-                  "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse, "sub_px": t.sub_px}
+                  "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse, "sub_px": t.sub_px,
+                  "fill_tol": t.fill_tol, "fill_rank": t.fill_rank}
                  for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
@@ -236,7 +264,8 @@ class Hybrid(Network):
                 "sgm_p1": "auto" if self.p1 is None else self.p1,
                 "hybrid_cost": "auto" if self.cost is None else self.cost,
                 "hybrid_coarse": "auto" if self.coarse is None else self.coarse,
-                "hybrid_sub_px": "auto" if self.sub_px is None else self.sub_px}
+                "hybrid_sub_px": "auto" if self.sub_px is None else self.sub_px,
+                "hybrid_fill": "auto" if self.fill is None else ("off" if self.fill is False else self.fill)}
 
 
 @dataclass

@@ -70,7 +70,8 @@ class Predictor:
     chosen per image by `hybrid_choice`), hybrid_size (W, H), hybrid_band ("auto": the rule's, None:
     no band), hybrid_cost ("ad" | "contrast"; None: the rule's), hybrid_coarse (None: the rule's),
     hybrid_sub_px (pixels of image motion between labels before labels go between planes; None: the
-    rule's, 0: never),
+    rule's, 0: never), hybrid_fill (the tolerance of the fill of pixels no measurement image sees,
+    `occlusion.fill_unseen`; None: the rule's, False: no fill),
     sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import plane_scene
-from mvdepth_cli import classical, geometry
+from mvdepth_cli import classical, geometry, occlusion
+from mvdepth_cli.methods import HYBRID_RULE
 from mvdepth_cli.predictor import METHODS, Predictor
 
 PLANES = geometry.inverse_depth_planes(64, 0.5, 50.0)
@@ -38,17 +39,25 @@ def test_hybrid_is_a_predictor_method_and_deterministic(tiny_weights) -> None:
 
 def test_hybrid_spanning_every_plane_equals_sgm_with_its_penalties(tiny_weights) -> None:
     scene = plane_scene(2.0, height=64, width=96)
-    hybrid = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-                       hybrid_window=63, hybrid_p2=32.0, hybrid_band=None, hybrid_cost="ad")
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
+              hybrid_window=63, hybrid_band=None, hybrid_cost="ad")
+    hybrid = Predictor(hybrid_p2=32.0, hybrid_fill=False, **kw)
     ref_norm, cost = hybrid.cost_volume(*scene)
     s = classical.hybrid_spread(np.ascontiguousarray(cost))
     sgm = Predictor(method="sgm", net_size=(96, 64), threads=1)
     _, full = sgm.cost_volume(*scene)
     expected = classical.winner_take_all(classical.sgm_aggregate(full, 2.0 * s, 32.0 * s, threads=1), PLANES)
     np.testing.assert_allclose(hybrid.predict(*scene), expected, rtol=1e-5, atol=1e-6)
+    # with the rule's fill: SGM's result, its pixels no measurement frame sees filled from the background
+    ref, meas, K, world_T_ref, poses = scene
+    _, homs = hybrid.views([ref, *meas], [K] * 3, [world_T_ref, *poses], 96, 64, "pixel")
+    tier = HYBRID_RULE[0]
+    filled = occlusion.fill_unseen(expected, PLANES, homs, [(64, 96)] * len(homs), tier.fill_tol, tier.fill_rank)
+    assert not np.array_equal(filled, expected)  # the plane scene's borders leave the measurement images
+    np.testing.assert_allclose(Predictor(hybrid_p2=32.0, **kw).predict(*scene), filled, rtol=1e-5, atol=1e-6)
     # a P1 given (or a tier's) is the one the refinement uses
     low = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-                    hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5, hybrid_cost="ad")
+                    hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5, hybrid_cost="ad", hybrid_fill=False)
     expected = classical.winner_take_all(classical.sgm_aggregate(full, 0.5 * s, 4.0 * s, threads=1), PLANES)
     np.testing.assert_allclose(low.predict(*scene), expected, rtol=1e-5, atol=1e-6)
 
@@ -60,7 +69,8 @@ def test_hybrid_over_contrast_spanning_every_plane_is_sgm_over_the_contrast_imag
 
     ref, meas, K, world_T_ref, poses = scene = plane_scene(2.0, height=64, width=96)
     hybrid = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-                       hybrid_window=63, hybrid_p2=16.0, hybrid_band=None, sgm_p1=1.0, hybrid_cost="contrast")
+                       hybrid_window=63, hybrid_p2=16.0, hybrid_band=None, sgm_p1=1.0, hybrid_cost="contrast",
+                       hybrid_fill=False)
     imgs, homs = hybrid.views([ref, *meas], [K] * 3, [world_T_ref, *poses], 96, 64, "pixel")
     normed = [local_contrast(img) for img in imgs]
     full = cost_volume_fast(normed[0], normed[1:], homs, threads=1)
@@ -202,3 +212,23 @@ def test_sgm_over_contrast_is_sgm_over_the_volume_of_contrast_normalised_images(
     assert Predictor(method="sgm", net_size=(96, 64)).depth_method.info()["sgm_cost"] == "ad"
     with pytest.raises(MvdepthError, match="sgm cost"):
         Predictor(method="sgm", sgm_cost="census")
+
+
+def test_hybrid_fill_is_checked_recorded_and_switchable(tiny_weights) -> None:
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import Hybrid
+
+    for bad in (-0.1, float("nan"), "x", True):
+        with pytest.raises(MvdepthError, match="fill"):
+            Hybrid(fill=bad)
+    rule = HYBRID_RULE[0]
+    assert Hybrid().tier(0.0).fill_tol == rule.fill_tol and Hybrid().tier(0.0).fill_rank == rule.fill_rank
+    assert Hybrid(fill=0.1).tier(0.0).fill_tol == 0.1 and Hybrid(fill=False).tier(0.0).fill_tol is None
+    tiers = Hybrid().info()["hybrid_rule"]["tiers"]
+    assert [(t["fill_tol"], t["fill_rank"]) for t in tiers] == [(t.fill_tol, t.fill_rank) for t in HYBRID_RULE]
+    assert Hybrid().info()["hybrid_fill"] == "auto" and Hybrid(fill=False).info()["hybrid_fill"] == "off"
+    scene = plane_scene(2.0, height=64, width=96)
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1)
+    on, off = Predictor(**kw).predict(*scene), Predictor(hybrid_fill=False, **kw).predict(*scene)
+    assert not np.array_equal(on, off) and np.array_equal(on, Predictor(**kw).predict(*scene))
+    assert Predictor(hybrid_fill=0.05, **kw).hybrid_info()["hybrid_fill"] == 0.05
