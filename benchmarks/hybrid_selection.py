@@ -39,7 +39,7 @@ import torch
 from tqdm import tqdm
 
 from mvdepth_cli import classical, occlusion, refine
-from mvdepth_cli.methods import CONTRAST_SPREAD, matched_images
+from mvdepth_cli.methods import CONTRAST_SPREAD, HYBRID_RULE, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE, SceneGenerator
@@ -72,6 +72,10 @@ SMOOTH = [(3, 2.0, 16.0, None, "contrast", 15, 3.0), (3, 2.0, 32.0, None, "contr
 # filled from the farther surface beside them (`occlusion.fill_unseen`; the eighth entry: the
 # z-buffer's tolerance, the ninth: the rank among 8 paths' values, 0 = the farthest)
 FILL = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, tol, rank) for tol in (0.02, 0.05, 0.1) for rank in (0, 1, 2)]
+# `--lr` adds these: that rule with the fill (2 %, rank 1), and with one measurement frame a
+# left-right check too (`occlusion.inconsistent`; the tenth entry: its tolerance in pixels). With two
+# measurement frames they are that rule exactly (the check needs one), so run them on one-frame kinds.
+LR = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, 0.02, 1, px) for px in (0.5, 1.0, 2.0)]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
@@ -85,6 +89,7 @@ OPTIONAL_CANDIDATES = {
     "sub": (SUB, "also the coarse-to-fine rule with labels between planes (`SUB`)"),
     "smooth": (SMOOTH, "also that rule with higher penalties (`SMOOTH`), for tiers of noisier images"),
     "fill": (FILL, "also that rule with the fill of pixels no measurement frame sees (`FILL`)"),
+    "lr": (LR, "also the fill with a left-right check for one measurement frame (`LR`; one-frame kinds)"),
 }
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
@@ -109,16 +114,21 @@ def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple
 
 
 def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0,
-                   sub_px: float | None = None, fill_tol: float | None = None, fill_rank: int = 1) -> str:
+                   sub_px: float | None = None, fill_tol: float | None = None, fill_rank: int = 1,
+                   lr_px: float | None = None) -> str:
     return f"w{window}/P1={p1:g}/P2={p2:g}/band={'-' if band is None else f'{band:g}'}" + \
         ("" if cost == "ad" else f"/{cost}") + (f"/coarse={coarse}" if coarse else "") + \
-        (f"/sub={sub_px:g}px" if sub_px else "") + ("" if fill_tol is None else f"/fill={fill_tol:g}r{fill_rank}")
+        (f"/sub={sub_px:g}px" if sub_px else "") + ("" if fill_tol is None else f"/fill={fill_tol:g}r{fill_rank}") + \
+        ("" if lr_px is None else f"/lr={lr_px:g}px")
 KEYS = ("l1_rel", "l1_inv", "cp")
 # the rules shipped before (printed whatever their rank): over the network's costs, then over contrast
 PREVIOUS = ("w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3 if residual < 0.5 "
             "else w0/P1=2/P2=16/band=-",
             "w7/P1=2/P2=8/band=-/contrast if residual < 0.3 else w7/P1=2/P2=16/band=0.5/contrast if residual < 0.5 "
             "else w5/P1=2/P2=8/band=0.5/contrast")
+
+
+WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (`LR`), by name
 
 
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple],
@@ -158,8 +168,18 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
             small = matched_images(small, "contrast")
         refined: dict[tuple, np.ndarray] = {}  # a refinement, by its first seven entries: fills share it
         for window, p1, p2, band, *more in candidates:
-            cost, coarse, sub_px, fill_tol, fill_rank = (more + ["ad", 0, None, None, 1][len(more):])[:5]
+            cost, coarse, sub_px, fill_tol, fill_rank, lr_px = (more + ["ad", 0, None, None, 1, None][len(more):])[:6]
             ad = cost == "ad"
+            if lr_px is not None:  # the check estimates the measurement view too: the whole method
+                name = candidate_name(window, p1, p2, band, cost, coarse, sub_px, fill_tol, fill_rank, lr_px)
+                assert fill_rank == HYBRID_RULE[0].fill_rank, "Predictor takes the rule's fill rank"
+                if name not in WHOLE_METHODS:
+                    WHOLE_METHODS[name] = Predictor(
+                        method="hybrid", threads=sgm.threads, hybrid_window=window, hybrid_p2=p2, hybrid_band=band,
+                        sgm_p1=p1, hybrid_cost=cost, hybrid_coarse=coarse, hybrid_sub_px=sub_px or 0,
+                        hybrid_fill=fill_tol, hybrid_lr_px=lr_px)
+                row[name] = metrics(WHOLE_METHODS[name].estimate(*args)[0])
+                continue
             key = (window, p1, p2, band, cost, coarse, sub_px)
             if key in refined:
                 out = refined[key]

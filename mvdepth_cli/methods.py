@@ -41,7 +41,10 @@ class HybridTier:
     refined depth (outside its image, or hidden by more than fill_tol x the depth:
     `occlusion.unseen`) take the inverse depth of the farther surface beside them
     (`occlusion.fill_from_background`, the `fill_rank`-th lowest of 8 paths' nearest seen pixels);
-    None: no fill."""
+    None: no fill. `lr_px`: with the fill and one measurement frame, that view is estimated as the
+    reference is, and the pixels whose round trip through its estimate misses by more than lr_px
+    pixels count as unseen too (`occlusion.inconsistent`, a left-right check: twice the work for
+    one-frame inputs); None: no check."""
 
     below: float
     window: int
@@ -53,15 +56,17 @@ class HybridTier:
     sub_px: float | None = None
     fill_tol: float | None = None
     fill_rank: int = 1
+    lr_px: float | None = None
 
 
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under); chosen on
 # generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py): one tier for every image,
 # +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images, with labels
 # between planes that are more than 3 px apart in the images (wide baselines), then the pixels no
-# measurement frame sees (z-buffer tolerance 2 %) filled from the second-farthest of 8 paths
+# measurement frame sees (z-buffer tolerance 2 %; with one measurement frame also those failing a
+# 1 px left-right check) filled from the second-farthest of 8 paths
 HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0, fill_tol=0.02,
-                          fill_rank=1),)
+                          fill_rank=1, lr_px=1.0),)
 HYBRID_COSTS = ("ad", "contrast")
 CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
@@ -134,7 +139,8 @@ class Hybrid(Network):
     size (`HybridTier.coarse`; None: the tier's, 0: none); sub_px: the largest image motion between
     labels before labels are added between planes (`HybridTier.sub_px`; None: the tier's, 0: never);
     fill: the tolerance of the fill of unseen pixels (`HybridTier.fill_tol`; None: the tier's,
-    False: no fill)."""
+    False: no fill); lr_px: the left-right check's tolerance for one-frame inputs
+    (`HybridTier.lr_px`; None: the tier's, 0: none)."""
 
     window: int | None = None
     p2: float | None = None
@@ -145,12 +151,13 @@ class Hybrid(Network):
     coarse: int | None = None
     sub_px: float | None = None
     fill: float | bool | None = None
+    lr_px: float | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
                                          "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost",
                                          "hybrid_coarse": "coarse", "hybrid_sub_px": "sub_px",
-                                         "hybrid_fill": "fill"}
+                                         "hybrid_fill": "fill", "hybrid_lr_px": "lr_px"}
 
     def __post_init__(self) -> None:
         if self.window is not None and (int(self.window) != self.window or self.window < 0):
@@ -172,6 +179,9 @@ class Hybrid(Network):
         if self.fill is not None and self.fill is not False and (
                 isinstance(self.fill, (str, bool)) or not (np.isfinite(self.fill) and self.fill >= 0)):
             raise MvdepthError(f"hybrid fill tolerance must be finite and >= 0, None or False, got {self.fill!r}")
+        if self.lr_px is not None and (isinstance(self.lr_px, (str, bool)) or not (np.isfinite(self.lr_px)
+                                                                                 and self.lr_px >= 0)):
+            raise MvdepthError(f"hybrid left-right tolerance must be finite and >= 0 pixels (0: none), got {self.lr_px!r}")
         size = (int(self.size[0]), int(self.size[1]))
         if min(size) < 1:
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
@@ -181,14 +191,15 @@ class Hybrid(Network):
         self.coarse = None if self.coarse is None else int(self.coarse)
         self.sub_px = None if self.sub_px is None else float(self.sub_px)
         self.fill = self.fill if self.fill is None or self.fill is False else float(self.fill)
+        self.lr_px = None if self.lr_px is None else float(self.lr_px)
         self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
     def tier(self, residual: float) -> HybridTier:
         """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
         (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band` / `cost` / `coarse` /
-        `sub_px` / `fill`, where given, instead (sub_px 0: None, no labels between planes; fill False:
-        fill_tol None, no fill)."""
+        `sub_px` / `fill` / `lr_px`, where given, instead (sub_px 0: None, no labels between planes;
+        fill False: fill_tol None, no fill; lr_px 0: None, no left-right check)."""
         rule = next(t for t in HYBRID_RULE if residual < t.below)
         sub_px = rule.sub_px if self.sub_px is None else (self.sub_px or None)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
@@ -196,7 +207,7 @@ class Hybrid(Network):
                           rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost,
                           rule.coarse if self.coarse is None else self.coarse, sub_px,
                           rule.fill_tol if self.fill is None else (None if self.fill is False else self.fill),
-                          rule.fill_rank)
+                          rule.fill_rank, rule.lr_px if self.lr_px is None else (self.lr_px or None))
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -211,7 +222,7 @@ class Hybrid(Network):
         ("contrast": the images' unit of local contrast), with labels between planes further apart
         than the tier's sub_px in the images; then the fill of the pixels no measurement image sees
         (`occlusion.fill_unseen`) where the tier has a fill_tol."""
-        from . import classical, refine  # noqa: PLC0415
+        from . import classical  # noqa: PLC0415
 
         w, h = self.size
         # the volume's statistics (a sort over its planes) only where something depends on them: the
@@ -229,6 +240,33 @@ class Hybrid(Network):
             prior = cv2.resize(prior, (w, h), interpolation=cv2.INTER_LINEAR)
         if tier.window == 0:  # no window: the prior as it is
             return prior
+        out, homs = self._refined(predictor, rgbs, Ks, poses, prior, spread, tier, threads)
+        if tier.fill_tol is None:
+            return out
+        from . import occlusion  # noqa: PLC0415
+
+        unseen = occlusion.unseen(out, predictor.inv_depths, homs, [(h, w)] * len(homs), tier.fill_tol, threads)
+        if tier.lr_px is not None and len(rgbs) == 2:
+            # one measurement view: it is estimated as the reference is, and the pixels whose round
+            # trip through its estimate misses count as unseen too (a left-right check)
+            swapped = ([rgbs[1], rgbs[0]], [Ks[1], Ks[0]], [poses[1], poses[0]])
+            ref_norm, cost = predictor.cost_volume(swapped[0][0], swapped[0][1:], swapped[1], swapped[2][0],
+                                                   swapped[2][1:], threads)
+            meas_prior = cv2.resize(np.asarray(predictor.network(ref_norm, cost, threads), np.float32), (w, h),
+                                    interpolation=cv2.INTER_LINEAR)
+            meas_spread = spread if tier.cost == "contrast" else classical.hybrid_statistics(_numpy_cost(cost))[0]
+            meas_out, meas_homs = self._refined(predictor, *swapped, meas_prior, meas_spread, tier, threads)
+            unseen |= occlusion.inconsistent(out, meas_out, predictor.inv_depths, homs[0], meas_homs[0], tier.lr_px)
+        return occlusion.fill_from_background(out, unseen, tier.fill_rank)
+
+    def _refined(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray],
+                 poses: list[np.ndarray], prior: np.ndarray, spread: float, tier: HybridTier,
+                 threads: int | None) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The tier's refinement of the prior (at `size`) -> (inverse depth at `size`, 1/m; the
+        measurement frames' plane homographies at that size)."""
+        from . import refine  # noqa: PLC0415
+
+        w, h = self.size
 
         def views(width: int, height: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
             imgs, homs = predictor.views(rgbs, Ks, poses, width, height, "pixel")
@@ -244,17 +282,12 @@ class Hybrid(Network):
         else:
             out = refine.hybrid_refine(imgs[0], imgs[1:], homs, predictor.inv_depths, prior, spread, tier.window,
                                        tier.p1, tier.p2, band=tier.band, threads=threads, sub_px=tier.sub_px)
-        if tier.fill_tol is None:
-            return out
-        from . import occlusion  # noqa: PLC0415
-
-        return occlusion.fill_unseen(out, predictor.inv_depths, homs, [img.shape[:2] for img in imgs[1:]],
-                                     tier.fill_tol, tier.fill_rank, threads=threads)
+        return out, homs
 
     def info(self) -> dict[str, Any]:
         tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
                   "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse, "sub_px": t.sub_px,
-                  "fill_tol": t.fill_tol, "fill_rank": t.fill_rank}
+                  "fill_tol": t.fill_tol, "fill_rank": t.fill_rank, "lr_px": t.lr_px}
                  for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
@@ -265,7 +298,8 @@ class Hybrid(Network):
                 "hybrid_cost": "auto" if self.cost is None else self.cost,
                 "hybrid_coarse": "auto" if self.coarse is None else self.coarse,
                 "hybrid_sub_px": "auto" if self.sub_px is None else self.sub_px,
-                "hybrid_fill": "auto" if self.fill is None else ("off" if self.fill is False else self.fill)}
+                "hybrid_fill": "auto" if self.fill is None else ("off" if self.fill is False else self.fill),
+                "hybrid_lr_px": "auto" if self.lr_px is None else self.lr_px}
 
 
 @dataclass

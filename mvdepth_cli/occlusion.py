@@ -103,6 +103,33 @@ def unseen(inv_hw: np.ndarray, inv_depths_d: np.ndarray, homs_list_d33: Sequence
     return unseen_hw
 
 
+def inconsistent(inv_hw: np.ndarray, meas_inv_hw: np.ndarray, inv_depths_d: np.ndarray, homs_d33: np.ndarray,
+                 meas_homs_d33: np.ndarray, max_px: float = 1.0) -> np.ndarray:
+    """The left-right check of one reference and one measurement view, each with its own estimate ->
+    bool (H, W): the reference pixels that land outside the measurement image at their inverse depth
+    (1/m), or whose measurement pixel (nearest), taken back at the measurement view's own inverse
+    depth there, misses them by more than max_px pixels. homs_d33: reference pixel -> measurement
+    pixel; meas_homs_d33: measurement pixel -> reference pixel (the views swapped), both over
+    inv_depths_d (the measurement view's inverse depths in its own camera)."""
+    if not (np.isfinite(max_px) and max_px >= 0):
+        raise ValueError(f"the left-right tolerance must be finite and >= 0 pixels, got {max_px}")
+    inv = np.asarray(inv_hw, np.float32)
+    meas_inv = np.asarray(meas_inv_hw, np.float32)
+    if inv.ndim != 2 or meas_inv.ndim != 2:
+        raise ValueError(f"need (H, W) inverse depths, got {inv.shape} and {meas_inv.shape}")
+    hm, wm = meas_inv.shape
+    u, v, _ = project_at_inverse_depth(inv, inv_depths_d, homs_d33)
+    back_u, back_v, _ = project_at_inverse_depth(meas_inv, inv_depths_d, meas_homs_d33)
+    with np.errstate(invalid="ignore"):
+        inside = (inv > 0) & (u > -0.5) & (u < wm - 0.5) & (v > -0.5) & (v < hm - 0.5)
+    nearest = np.clip(np.rint(np.where(inside, v, 0)), 0, hm - 1).astype(np.intp) * wm + \
+        np.clip(np.rint(np.where(inside, u, 0)), 0, wm - 1).astype(np.intp)
+    h, w = inv.shape
+    miss = np.hypot(back_u.reshape(-1)[nearest] - np.arange(w)[None, :], back_v.reshape(-1)[nearest] - np.arange(h)[:, None])
+    with np.errstate(invalid="ignore"):
+        return ~(inside & (miss <= max_px))
+
+
 @lru_cache(maxsize=8)
 def _lines(h: int, w: int) -> tuple[np.ndarray, ...]:
     """Flat pixel indices of an h x w image along rows, columns, diagonals and anti-diagonals, one

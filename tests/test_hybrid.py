@@ -232,3 +232,23 @@ def test_hybrid_fill_is_checked_recorded_and_switchable(tiny_weights) -> None:
     on, off = Predictor(**kw).predict(*scene), Predictor(hybrid_fill=False, **kw).predict(*scene)
     assert not np.array_equal(on, off) and np.array_equal(on, Predictor(**kw).predict(*scene))
     assert Predictor(hybrid_fill=0.05, **kw).hybrid_info()["hybrid_fill"] == 0.05
+
+
+def test_hybrid_left_right_check_runs_for_one_measurement_frame_only(tiny_weights) -> None:
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import Hybrid
+
+    for bad in (-1.0, float("inf"), "x", True):
+        with pytest.raises(MvdepthError, match="left-right"):
+            Hybrid(lr_px=bad)
+    assert Hybrid(lr_px=2).tier(0.0).lr_px == 2.0 and Hybrid(lr_px=0).tier(0.0).lr_px is None
+    assert Hybrid().tier(0.0).lr_px == HYBRID_RULE[0].lr_px and Hybrid(lr_px=1.5).info()["hybrid_lr_px"] == 1.5
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=64, width=96)
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1)
+    one = (ref, meas[:1], K, world_T_ref, poses[:1])
+    with_check, without = Predictor(hybrid_lr_px=0.5, **kw), Predictor(hybrid_lr_px=0, **kw)
+    out = with_check.predict(*one)
+    np.testing.assert_array_equal(out, with_check.predict(*one))
+    assert not np.array_equal(out, without.predict(*one))
+    two = (ref, meas, K, world_T_ref, poses)  # two measurement frames: no check
+    np.testing.assert_array_equal(with_check.predict(*two), without.predict(*two))

@@ -136,3 +136,25 @@ def test_bad_input() -> None:
         occlusion.unseen(inv, PLANES, [_homs(0.1)], [])
     with pytest.raises(ValueError, match="homographies"):
         occlusion.unseen(inv, PLANES, [_homs(0.1)[:3]], [(H, W)])
+
+
+def test_left_right_check_of_exact_estimates() -> None:
+    """Both views' true inverse depths: the wall hidden behind the square (its round trip lands on
+    the square in the measurement view and comes back 7 px off) and the wall outside the measurement
+    image fail; every other pixel comes back to itself."""
+    meas_inv = np.full((H, W), WALL, np.float32)
+    meas_inv[8:24, 20:30] = SQUARE  # the square 10 px to the left in the camera 0.1 m to the right
+    bad = occlusion.inconsistent(_wall_and_square(), meas_inv, PLANES, _homs(0.1), _homs(-0.1), max_px=1.0)
+    expected = np.zeros(W, bool)
+    expected[:3] = expected[23:30] = True
+    np.testing.assert_array_equal(bad[10:22], np.broadcast_to(expected, (12, W)))
+    np.testing.assert_array_equal(bad[:6], np.broadcast_to(np.arange(W) < 3, (6, W)))
+    # a measurement estimate 2 px of shift off everywhere fails a 1 px check and passes a 3 px one
+    off = np.full((H, W), WALL + 0.02, np.float32)  # 0.02 1/m x 100 px x 0.1 m = 0.2 px: passes
+    assert not occlusion.inconsistent(np.full((H, W), WALL, np.float32), off, PLANES, _homs(0.1), _homs(-0.1))[:, 3:].any()
+    off = np.full((H, W), WALL + 0.2, np.float32)  # 2 px
+    plain = np.full((H, W), WALL, np.float32)
+    assert occlusion.inconsistent(plain, off, PLANES, _homs(0.1), _homs(-0.1), 1.0)[:, 3:].all()
+    assert not occlusion.inconsistent(plain, off, PLANES, _homs(0.1), _homs(-0.1), 3.0)[:, 3:].any()
+    with pytest.raises(ValueError, match="left-right tolerance"):
+        occlusion.inconsistent(plain, off, PLANES, _homs(0.1), _homs(-0.1), -1.0)
