@@ -374,6 +374,23 @@ def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     return built[method]
 
 
+OCCLUSIONS = ("auto", "fill", "off")  # `--occlusions`: what the hybrid does with the pixels no measurement frame sees
+
+
+def occlusion_options(method: str, occlusions: str = "auto") -> dict[str, Any]:
+    """The `Predictor` keywords of `--occlusions`: "auto" (the rule's: the pixels no measurement frame
+    sees filled from the background, with a left-right check where there is one measurement frame),
+    "fill" (the fill without the check: it costs L1-rel on one-frame inputs, MODEL_CARD.md) or "off"
+    (neither). Only the hybrid has them: a one-line error for another method."""
+    if occlusions not in OCCLUSIONS:
+        raise MvdepthError(f"--occlusions must be one of {', '.join(OCCLUSIONS)}, got {occlusions!r}")
+    if occlusions == "auto":
+        return {}
+    if method != "hybrid":
+        raise MvdepthError(f"--occlusions applies to the hybrid method, not to {method}")
+    return {"hybrid_lr_px": 0} if occlusions == "fill" else {"hybrid_fill": False}
+
+
 def cost_options(method: str, cost: str | None) -> dict[str, str]:
     """The `Predictor` keyword that sets what `method` matches (`--cost`): hybrid_cost for the
     hybrid, sgm_cost for SGM; none for None (the method's own). Other methods match nothing of

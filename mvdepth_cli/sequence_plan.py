@@ -31,7 +31,8 @@ class SequenceConfig:
     min_angle (deg) / min_baseline (m): what makes a new measurement frame; measurements: how many
     of the most recent ones a frame uses; every: process every N-th frame of the recording;
     weights / method / cost / device / precision: the predictor made when none is given (cost: what
-    the hybrid or SGM matches, `methods.cost_options`; None: the method's own); resume: reuse
+    the hybrid or SGM matches, `methods.cost_options`; None: the method's own; occlusions: what the
+    hybrid does with pixels no measurement frame sees, `methods.occlusion_options`); resume: reuse
     frames whose files are complete; point_cloud: also S.points.ply and sequence.points.ply;
     depth_scale: depth PNG units per metre; progress: a progress bar; max_frames: stop, unfinished,
     before predicting frame max_frames + 1; workers: frames predicted at once (None:
@@ -47,6 +48,7 @@ class SequenceConfig:
     weights: str | Path | None = None
     method: str = DEFAULT_METHOD
     cost: str | None = None
+    occlusions: str = "auto"
     min_angle: float = 15.0
     min_baseline: float = 0.3
     measurements: int = 2

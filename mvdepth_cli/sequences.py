@@ -28,7 +28,7 @@ from tqdm import tqdm
 from .checkpoint import DEFAULT_WEIGHTS
 from .errors import MvdepthError
 from .outputs import ensure_out_dir
-from .methods import cost_options
+from .methods import cost_options, occlusion_options
 from .predictor import NETWORK_METHODS, Predictor
 from .sequence import SequenceResult, run_sequence
 from .sequence_plan import SUMMARY_JSON, SequenceConfig
@@ -116,7 +116,8 @@ def _predictor(config: SequenceConfig, launch: Launch) -> tuple[Predictor, Seque
     if device == "cuda":
         device = f"cuda:{launch.local_rank}"  # no CUDA: the predictor's one-line error
     predictor = Predictor(weights=config.weights, device=device, precision=config.precision, method=config.method,
-                          **cost_options(config.method, config.cost))
+                          **cost_options(config.method, config.cost),
+                          **occlusion_options(config.method, config.occlusions))
     if config.weights is None and predictor.method in NETWORK_METHODS:
         config = replace(config, weights=DEFAULT_WEIGHTS)
     return predictor, config, model_info(predictor, config.weights, True)

@@ -201,3 +201,25 @@ def test_pose_conventions_are_converted_and_a_wrong_one_is_named(tmp_path, conve
         wrong = _run(_args(paths, tmp_path / "wrong", "--method", "planesweep", "--pose-convention", convention))
         assert wrong.exit_code == 0
         assert "match far better with the poses read as if --pose-direction w2c" in wrong.output, wrong.output
+
+
+def test_occlusions_option_sets_the_fill_and_is_refused_where_it_means_nothing(scene_paths, tmp_path, tiny_weights):
+    outs = {}
+    for mode in ("auto", "fill", "off"):
+        out = tmp_path / mode
+        result = _run(_args(scene_paths, out, "--weights", str(tiny_weights), "--occlusions", mode))
+        assert result.exit_code == 0, result.output
+        outs[mode] = (out / "ref.invdepth.exr").read_bytes()
+    assert outs["auto"] == outs["fill"]  # two measurement images: no left-right check to leave out
+    assert outs["auto"] != outs["off"]  # the plane's borders leave the measurement images: filled
+    ref, meas, K, world_T_ref, poses = plane_scene(DEPTH_M, height=96, width=128, baseline_m=0.15)
+    one = write_scene(tmp_path / "one-in", (ref, meas[:1], K, world_T_ref, poses[:1]))
+    checked = {}
+    for mode in ("auto", "fill"):  # one measurement image: auto adds the left-right check
+        result = _run(_args(one, tmp_path / f"one-{mode}", "--weights", str(tiny_weights), "--occlusions", mode))
+        assert result.exit_code == 0, result.output
+        checked[mode] = (tmp_path / f"one-{mode}" / "ref.invdepth.exr").read_bytes()
+    assert checked["auto"] != checked["fill"]
+    bad = CliRunner().invoke(cli, _args(scene_paths, tmp_path / "bad", "--method", "sgm", "--occlusions", "off"))
+    assert_one_line_error(bad, "--occlusions applies to the hybrid method")
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())

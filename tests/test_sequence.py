@@ -597,3 +597,6 @@ def test_cost_sets_what_sgm_matches_and_is_refused_where_it_means_nothing(hand_f
     assert_one_line_error(invoke("sequence", hand_folder, "--out", tmp_path / "bad", "--method", "planesweep",
                                  "--cost", "contrast"), "--cost applies to the hybrid and sgm")
     assert not (tmp_path / "bad" / "summary.json").exists()
+    assert_one_line_error(invoke("sequence", hand_folder, "--out", tmp_path / "bad2", "--method", "sgm",
+                                 "--occlusions", "off"), "--occlusions applies to the hybrid method")
+    assert not (tmp_path / "bad2" / "summary.json").exists()

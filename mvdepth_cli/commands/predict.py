@@ -29,6 +29,10 @@ from .pose_options import pose_options
               help="What the hybrid or sgm matches: ad (absolute differences of the images, the network's cost "
                    "volume) or contrast (of locally contrast-normalised images) [default: the method's own: "
                    "hybrid contrast, sgm ad].")
+@click.option("--occlusions", type=click.Choice(["auto", "fill", "off"]), default="auto", show_default=True,
+              help="What the hybrid does with pixels no measurement image sees: auto fills them from the farther "
+                   "surface beside them, with a left-right check where there is one measurement image (twice the "
+                   "time there); fill: the fill without that check; off: neither.")
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16"]), default="auto", show_default=True,
               help="Network precision; auto = bf16 where the CPU (AMX, AVX512-BF16) or GPU computes it natively, "
@@ -40,8 +44,8 @@ from .pose_options import pose_options
                    "the EXR keeps them.")
 @pose_options
 def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[str, ...], weights: Path | None,
-            out_dir: Path, method: str, cost: str | None, device: str, precision: str, depth_scale: float,
-            min_confidence: float, pose_convention: str, pose_direction: str) -> None:
+            out_dir: Path, method: str, cost: str | None, occlusions: str, device: str, precision: str,
+            depth_scale: float, min_confidence: float, pose_convention: str, pose_direction: str) -> None:
     """Depth map of REF from one or more MEAS images with known poses and intrinsics.
 
     Writes REF_STEM.invdepth.exr (1/m), REF_STEM.depth.png (uint16), REF_STEM.preview.png and
@@ -55,7 +59,7 @@ def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[st
     result = predict_files(ref, list(meas), poses, list(intrinsics), out_dir, weights=weights, device=device,
                            precision=precision, method=method, depth_scale=depth_scale,
                            pose_convention=pose_convention, pose_direction=pose_direction,
-                           min_confidence=min_confidence, cost=cost)
+                           min_confidence=min_confidence, cost=cost, occlusions=occlusions)
     inv = result.inv_depth
     ok = inv[inv > 0]
     depth = f"median depth {1.0 / float(np.median(ok)):.2f} m" if ok.size else "no valid depth"
