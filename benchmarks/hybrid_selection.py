@@ -72,10 +72,13 @@ SMOOTH = [(3, 2.0, 16.0, None, "contrast", 15, 3.0), (3, 2.0, 32.0, None, "contr
 # filled from the farther surface beside them (`occlusion.fill_unseen`; the eighth entry: the
 # z-buffer's tolerance, the ninth: the rank among 8 paths' values, 0 = the farthest)
 FILL = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, tol, rank) for tol in (0.02, 0.05, 0.1) for rank in (0, 1, 2)]
-# `--lr` adds these: that rule with the fill (2 %, rank 1), and with one measurement frame a
-# left-right check too (`occlusion.inconsistent`; the tenth entry: its tolerance in pixels). With two
-# measurement frames they are that rule exactly (the check needs one), so run them on one-frame kinds.
-LR = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, 0.02, 1, px) for px in (0.5, 1.0, 2.0)]
+# `--fill-tight` adds these: lower tolerances than FILL's lowest, the best of that grid
+FILL_TIGHT = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, tol, 1) for tol in (0.0, 0.01)]
+# `--lr` adds these: that rule with the fill (1 %, rank 1: chosen with `--fill-tight`), and with one
+# measurement frame a left-right check too (`occlusion.inconsistent`; the tenth entry: its tolerance
+# in pixels). With two measurement frames they are that rule exactly (the check needs one), so run
+# them on one-frame kinds.
+LR = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, 0.01, 1, px) for px in (0.5, 1.0, 2.0)]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
@@ -89,6 +92,7 @@ OPTIONAL_CANDIDATES = {
     "sub": (SUB, "also the coarse-to-fine rule with labels between planes (`SUB`)"),
     "smooth": (SMOOTH, "also that rule with higher penalties (`SMOOTH`), for tiers of noisier images"),
     "fill": (FILL, "also that rule with the fill of pixels no measurement frame sees (`FILL`)"),
+    "fill-tight": (FILL_TIGHT, "also the fill with tolerances below 2 % (`FILL_TIGHT`)"),
     "lr": (LR, "also the fill with a left-right check for one measurement frame (`LR`; one-frame kinds)"),
 }
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)

@@ -63,9 +63,9 @@ class HybridTier:
 # generated scenes only (MODEL_CARD.md, benchmarks/hybrid_selection.py): one tier for every image,
 # +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images, with labels
 # between planes that are more than 3 px apart in the images (wide baselines), then the pixels no
-# measurement frame sees (z-buffer tolerance 2 %; with one measurement frame also those failing a
+# measurement frame sees (z-buffer tolerance 1 %; with one measurement frame also those failing a
 # 1 px left-right check) filled from the second-farthest of 8 paths
-HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0, fill_tol=0.02,
+HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0, fill_tol=0.01,
                           fill_rank=1, lr_px=1.0),)
 HYBRID_COSTS = ("ad", "contrast")
 CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
