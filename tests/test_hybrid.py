@@ -252,3 +252,59 @@ def test_hybrid_left_right_check_runs_for_one_measurement_frame_only(tiny_weight
     assert not np.array_equal(out, without.predict(*one))
     two = (ref, meas, K, world_T_ref, poses)  # two measurement frames: no check
     np.testing.assert_array_equal(with_check.predict(*two), without.predict(*two))
+
+
+def _square_before_wall(height: int = 64, width: int = 96, baseline_m: float = 0.15):
+    """A textured square at 1 m in front of a textured wall at 3 m, seen by a reference camera and
+    one camera baseline_m to its right (ray-cast, so the wall behind the square is hidden there)
+    -> (ref_rgb, [meas_rgb], K, world_T_ref, [world_T_meas], true inverse depth of the reference)."""
+    import cv2
+
+    from conftest import textured_image
+
+    K = geometry.make_K(0.8 * width, 0.8 * width, width / 2 - 0.5, height / 2 - 0.5)
+    tex = {z: textured_image(256, 256, seed).astype(np.float32) for z, seed in ((1.0, 1), (3.0, 2))}
+    square_x, square_y = (-0.1, 0.15), (-0.2, 0.2)  # metres, on the plane z = 1 m
+    us, vs = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    rays_x, rays_y = (us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1]
+
+    def render(cx: float) -> tuple[np.ndarray, np.ndarray]:
+        on_square = ((rays_x + cx > square_x[0]) & (rays_x + cx < square_x[1])
+                     & (rays_y > square_y[0]) & (rays_y < square_y[1]))
+        img = np.zeros((height, width, 3), np.float32)
+        for z in (3.0, 1.0):
+            px = ((rays_x * z + cx) * 400.0 + 128.0).astype(np.float32)  # 400 texture px a metre
+            py = (rays_y * z * 400.0 + 128.0).astype(np.float32)
+            look = cv2.remap(tex[z], px, py, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            img = np.where((on_square if z == 1.0 else ~on_square)[..., None], look, img)
+        return np.clip(img, 0, 255).astype(np.uint8), np.where(on_square, 1.0, 1.0 / 3.0).astype(np.float32)
+
+    ref, inv_true = render(0.0)
+    meas, _ = render(baseline_m)
+    world_T_meas = np.eye(4)
+    world_T_meas[0, 3] = baseline_m
+    return ref, [meas], K, np.eye(4), [world_T_meas], inv_true
+
+
+def test_hybrid_fills_the_wall_hidden_behind_a_square_from_the_wall(tiny_weights) -> None:
+    """One measurement frame, a square in front of a wall: where the measurement camera sees the
+    square instead of the wall behind it, matching has nothing to go on; the fill (and the
+    left-right check) give those pixels the wall's depth. The window (+-31 planes, 63 of the 64)
+    holds both surfaces' planes wherever the (random) network puts its centre."""
+    ref, meas, K, world_T_ref, poses, inv_true = _square_before_wall()
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
+              hybrid_window=31, hybrid_coarse=0, hybrid_band=None)
+    scene = (ref, meas, K, world_T_ref, poses)
+    _, homs = Predictor(**kw).views([ref, *meas], [K] * 2, [world_T_ref, *poses], 96, 64, "pixel")
+    hidden = occlusion.unseen(inv_true, PLANES, homs, [(64, 96)], 0.01) & (inv_true < 0.5)
+    hidden[:, :6] = False  # the wall left of the image in the measurement camera: not the square's doing
+    assert 200 < hidden.sum() < 600  # a strip ~7.7 px wide beside the square
+    seen_wall = (inv_true < 0.5) & ~hidden
+    seen_wall[:, :6] = False
+    within = {}  # the share of pixels within 10 % of the true inverse depth: the hidden strip, the seen wall
+    for name, extra in (("off", dict(hybrid_fill=False)), ("fill", dict(hybrid_lr_px=0)), ("auto", {})):
+        rel = np.abs(Predictor(**kw, **extra).predict(*scene) - inv_true) / inv_true
+        within[name] = (float((rel[hidden] < 0.1).mean()), float((rel[seen_wall] < 0.1).mean()))
+    assert within["off"][0] < 0.8 and within["fill"][0] > within["off"][0] + 0.05, within
+    assert within["auto"][0] > 0.95, within  # the left-right check finds the fattened square too
+    assert all(seen > 0.9 for _, seen in within.values()), within
