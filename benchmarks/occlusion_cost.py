@@ -24,6 +24,9 @@ from mvdepth_cli.methods import HYBRID_RULE
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.synthetic import SceneGenerator
 
+# speed_parts.py, beside this script
+from speed_parts import median_ms
+
 FIRST_SEED = 30_000_000
 
 
@@ -41,16 +44,6 @@ def interleaved_ms(a: Predictor, b: Predictor, scenes: list, rounds: int) -> tup
                     times[name].append((time.perf_counter() - t0) * 1e3)
     ta, tb = np.array(times["a"]), np.array(times["b"])
     return float(np.median(ta)), float(np.median(tb)), float(np.median(ta - tb))
-
-
-def median_ms(call, reps: int = 30) -> float:
-    call()
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        call()
-        out.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(out))
 
 
 def main() -> None:
@@ -81,9 +74,11 @@ def main() -> None:
                             "pixel")
     sizes = [(256, 320)] * len(homs)
     mask = occlusion.unseen(inv, default.inv_depths, homs, sizes, tier.fill_tol, args.threads)
-    print(f"kernels alone (320x256, {mask.mean() * 100:.0f} % unseen): unseen of two frames "
-          f"{median_ms(lambda: occlusion.unseen(inv, default.inv_depths, homs, sizes, tier.fill_tol, args.threads)):.2f}"
-          f" ms, fill {median_ms(lambda: occlusion.fill_from_background(inv, mask, tier.fill_rank)):.2f} ms")
+    unseen_ms = median_ms(lambda: occlusion.unseen(inv, default.inv_depths, homs, sizes, tier.fill_tol, args.threads),
+                          30, 1)
+    fill_ms = median_ms(lambda: occlusion.fill_from_background(inv, mask, tier.fill_rank), 30, 1)
+    print(f"kernels alone (320x256, {mask.mean() * 100:.0f} % unseen): unseen of two frames {unseen_ms:.2f} ms, "
+          f"fill {fill_ms:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -88,6 +88,17 @@ def _numpy_cost(cost_dhw: np.ndarray | torch.Tensor) -> np.ndarray:
     return cost_dhw.float().cpu().numpy() if isinstance(cost_dhw, torch.Tensor) else cost_dhw
 
 
+def _spread(tier: HybridTier, cost_dhw: np.ndarray | torch.Tensor, stats: tuple[float, float] | None = None) -> float:
+    """The unit of the tier's penalties: 1 for the "contrast" cost (its images' unit of contrast),
+    else the spread of the network's volume `cost_dhw` (`stats`: its `classical.hybrid_statistics`,
+    where already made)."""
+    if tier.cost == "contrast":
+        return CONTRAST_SPREAD
+    from . import classical  # noqa: PLC0415
+
+    return (stats or classical.hybrid_statistics(_numpy_cost(cost_dhw)))[0]
+
+
 class DepthMethod:
     """What every method has. options: `Predictor` keyword -> this object's field."""
 
@@ -220,8 +231,10 @@ class Hybrid(Network):
         `refine.hybrid_refine` (coarse to fine where the tier says) over the tier's cost, its
         penalties scaled by the spread of `cost_dhw` (the network's volume; "ad") or by 1
         ("contrast": the images' unit of local contrast), with labels between planes further apart
-        than the tier's sub_px in the images; then the fill of the pixels no measurement image sees
-        (`occlusion.fill_unseen`) where the tier has a fill_tol."""
+        than the tier's sub_px in the images; then, where the tier has a fill_tol, the pixels no
+        measurement image sees (`occlusion.unseen`; with one measurement image and the tier's lr_px,
+        also those failing the left-right check, `occlusion.inconsistent`) filled from the background
+        (`occlusion.fill_from_background`)."""
         from . import classical  # noqa: PLC0415
 
         w, h = self.size
@@ -231,10 +244,7 @@ class Hybrid(Network):
         if len(HYBRID_RULE) > 1:
             stats = classical.hybrid_statistics(_numpy_cost(cost_dhw))
         tier = self.tier(0.0 if stats is None else stats[1])
-        if tier.cost == "contrast":
-            spread = CONTRAST_SPREAD
-        else:
-            spread = (stats or classical.hybrid_statistics(_numpy_cost(cost_dhw)))[0]
+        spread = _spread(tier, cost_dhw, stats)
         prior = np.asarray(prior_inv_hw, np.float32)
         if prior.shape != (h, w):
             prior = cv2.resize(prior, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -252,10 +262,9 @@ class Hybrid(Network):
             swapped = ([rgbs[1], rgbs[0]], [Ks[1], Ks[0]], [poses[1], poses[0]])
             ref_norm, cost = predictor.cost_volume(swapped[0][0], swapped[0][1:], swapped[1], swapped[2][0],
                                                    swapped[2][1:], threads)
-            meas_prior = cv2.resize(np.asarray(predictor.network(ref_norm, cost, threads), np.float32), (w, h),
+            meas_prior = cv2.resize(np.asarray(self.infer(predictor, ref_norm, cost, threads), np.float32), (w, h),
                                     interpolation=cv2.INTER_LINEAR)
-            meas_spread = spread if tier.cost == "contrast" else classical.hybrid_statistics(_numpy_cost(cost))[0]
-            meas_out, meas_homs = self._refined(predictor, *swapped, meas_prior, meas_spread, tier, threads)
+            meas_out, meas_homs = self._refined(predictor, *swapped, meas_prior, _spread(tier, cost), tier, threads)
             unseen |= occlusion.inconsistent(out, meas_out, predictor.inv_depths, homs[0], meas_homs[0], tier.lr_px)
         return occlusion.fill_from_background(out, unseen, tier.fill_rank)
 
@@ -357,8 +366,8 @@ OPTIONS = frozenset(kw for cls in _CLASSES.values() for kw in cls.options)
 
 def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     """The method object for a name (with its `Predictor` keywords: hybrid_window, hybrid_p2,
-    hybrid_size, hybrid_band, hybrid_cost, hybrid_coarse, hybrid_sub_px, sgm_p1, sgm_p2, sgm_cost,
-    box), or `method` itself when it is one. Every option is checked, also those of other methods
+    hybrid_size, hybrid_band, hybrid_cost, hybrid_coarse, hybrid_sub_px, hybrid_fill, hybrid_lr_px,
+    sgm_p1, sgm_p2, sgm_cost, box), or `method` itself when it is one. Every option is checked, also those of other methods
     (which are otherwise unused)."""
     if isinstance(method, DepthMethod):
         if options:

@@ -71,7 +71,8 @@ class Predictor:
     no band), hybrid_cost ("ad" | "contrast"; None: the rule's), hybrid_coarse (None: the rule's),
     hybrid_sub_px (pixels of image motion between labels before labels go between planes; None: the
     rule's, 0: never), hybrid_fill (the tolerance of the fill of pixels no measurement image sees,
-    `occlusion.fill_unseen`; None: the rule's, False: no fill),
+    `occlusion.fill_unseen`; None: the rule's, False: no fill), hybrid_lr_px (the tolerance, px, of
+    the left-right check for one measurement image, `occlusion.inconsistent`; None: the rule's, 0: none),
     sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it
