@@ -32,6 +32,7 @@ import itertools
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -92,7 +93,7 @@ OPTIONAL_CANDIDATES = {
     "sub": (SUB, "also the coarse-to-fine rule with labels between planes (`SUB`)"),
     "smooth": (SMOOTH, "also that rule with higher penalties (`SMOOTH`), for tiers of noisier images"),
     "fill": (FILL, "also that rule with the fill of pixels no measurement frame sees (`FILL`)"),
-    "fill-tight": (FILL_TIGHT, "also the fill with tolerances below 2 % (`FILL_TIGHT`)"),
+    "fill-tight": (FILL_TIGHT, "also the fill with tolerances below 2 %% (`FILL_TIGHT`)"),
     "lr": (LR, "also the fill with a left-right check for one measurement frame (`LR`; one-frame kinds)"),
 }
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
@@ -135,21 +136,33 @@ PREVIOUS = ("w7/P1=2/P2=8/band=0.5 if residual < 0.25 else w5/P1=2/P2=8/band=0.3
 WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (`LR`), by name
 
 
+def kind_generator(kind: str) -> SceneGenerator:
+    """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames and baselines."""
+    wide = kind.endswith(WIDE_BASELINE)
+    n_meas = 1 if kind.removesuffix(WIDE_BASELINE).endswith(ONE_FRAME) else 2
+    return SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
+                          sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
+                          baseline_scale=WIDE_BASELINE_SCALE if wide else 1.0)
+
+
+def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np.ndarray]]:
+    """(the scene of `seed`, its measurement poses as the method is given them: perturbed for the
+    "+pose" kinds, from a generator seeded by `seed`)."""
+    s = gen.sample(seed)
+    meas_T = list(s.world_T_meas)
+    if "+" in kind:
+        rng = np.random.default_rng(seed)
+        meas_T = [perturb_pose(T, rng, POSE_NOISE[kind[kind.index("+"):]]) for T in meas_T]
+    return s, meas_T
+
+
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple],
                sgm_contrast: Predictor | None = None) -> list[dict]:
     """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
-    wide = kind.endswith(WIDE_BASELINE)
-    n_meas = 1 if kind.removesuffix(WIDE_BASELINE).endswith(ONE_FRAME) else 2
-    gen = SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
-                         sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
-                         baseline_scale=WIDE_BASELINE_SCALE if wide else 1.0)
+    gen = kind_generator(kind)
     rows = []
     for i in tqdm(range(n), desc=kind, unit="scene"):
-        s = gen.sample(FIRST_SEED + i)
-        meas_T = list(s.world_T_meas)
-        if "+" in kind:
-            rng = np.random.default_rng(FIRST_SEED + i)
-            meas_T = [perturb_pose(T, rng, POSE_NOISE[kind[kind.index("+"):]]) for T in meas_T]
+        s, meas_T = kind_sample(kind, gen, FIRST_SEED + i)
         args = (s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, meas_T)
         ref_norm, cost = net.cost_volume(*args)
         prior = cv2.resize(net.infer(ref_norm, cost), (320, 256), interpolation=cv2.INTER_LINEAR)

@@ -7,7 +7,8 @@ from 20,000,000 on; training uses seeds below 400,000, its validation 1,000,000,
 10,000,000 on, the hybrid's choice of window 30,000,000 on, the accuracy benchmark 40,000,000 on),
 rendered ordinary (with sensor effects, as in training) and clean (the same scenes without them),
 and with `--kinds` also ordinary-wide and clean-wide (three times the baselines: several pixels
-of image motion between neighbouring planes).
+of image motion between neighbouring planes) and the other kinds of `hybrid_selection.py` (light
+sensor effects, measurement poses with a SLAM system's errors "+pose", one measurement frame "-1").
 Prints one table (mean over scenes of L1-rel, L1-inv, sc-inv, C.P., per kind and the mean C.P. of
 the kinds) and writes JSON. The real data of shared/data is never used to choose between models:
 `benchmarks/accuracy.py` measures the chosen one.
@@ -27,19 +28,22 @@ import torch
 
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.predictor import DEFAULT_METHOD, Predictor
-from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE, SceneGenerator
+from hybrid_selection import KINDS as SELECTION_KINDS  # the scripts' folder is on sys.path
+from hybrid_selection import MORE_KINDS, kind_generator, kind_sample
 
 FIRST_SEED = 20_000_000
-KINDS = ("ordinary", "clean", "ordinary-wide", "clean-wide")  # -wide: three times the baselines
+KINDS = ("ordinary", "clean", "ordinary-wide", "clean-wide", *(k for k in (*SELECTION_KINDS, *MORE_KINDS)
+                                                                 if k not in ("ordinary", "clean", "ordinary-wide",
+                                                                              "clean-wide")))
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp")
 
 
 def evaluate(weights: Path, method: str, scenes: list, threads: int | None) -> dict[str, float]:
-    """Mean metrics of one checkpoint over the scenes."""
+    """Mean metrics of one checkpoint over the scenes ((sample, measurement poses) each)."""
     predictor = Predictor(weights=weights, threads=threads, method=method)
     rows = []
-    for s in scenes:
-        inv = predictor.predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, s.world_T_meas)
+    for s, meas_T in scenes:
+        inv = predictor.predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, meas_T)
         rows.append(depth_metrics(1.0 / inv, s.depth_m))
     return {k: float(np.mean([r[k] for r in rows])) for k in KEYS}
 
@@ -59,10 +63,8 @@ def main() -> None:
     kinds = [k for k in args.kinds.split(",") if k]
     if unknown := set(kinds) - set(KINDS):
         parser.error(f"unknown kinds: {sorted(unknown)} (known: {', '.join(KINDS)})")
-    scenes = {kind: [SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=kind.startswith("clean"),
-                                    baseline_scale=WIDE_BASELINE_SCALE if kind.endswith("-wide") else 1.0
-                                    ).sample(FIRST_SEED + k)
-                     for k in range(args.scenes)] for kind in kinds}
+    scenes = {kind: [kind_sample(kind, gen, FIRST_SEED + k) for k in range(args.scenes)]
+              for kind in kinds for gen in [kind_generator(kind)]}
     results: dict = {}
     print(f"{'checkpoint':48s} {'method':8s} " + " ".join(f"{kind[:5]:>5s} {'L1-rel':>7s} {'L1-inv':>7s} {'C.P. %':>7s}"
                                                           for kind in kinds) + f" {'mean C.P.':>9s}")
@@ -75,7 +77,7 @@ def main() -> None:
                 f"{'':5s} {r[k]['l1_rel']:7.4f} {r[k]['l1_inv']:7.4f} {r[k]['cp']:7.2f}" for k in kinds)
                 + f" {r['mean_cp']:9.2f}", flush=True)
     print(f"{args.scenes} generated scenes per kind (seeds {FIRST_SEED}-{FIRST_SEED + args.scenes - 1}), 320x256, "
-          f"2 measurement frames; {time.perf_counter() - t0:.0f} s")
+          f"2 measurement frames (1 for the -1 kinds); {time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"scenes": args.scenes, "first_seed": FIRST_SEED, "kinds": kinds,

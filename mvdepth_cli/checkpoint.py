@@ -28,6 +28,9 @@ from .errors import MvdepthError, file_error
 from .model import MVDepthNet
 
 SETTINGS_KEY = "mvdepth_settings"
+# what the network's cost volume is made of: absolute differences of the normalised images as they
+# are (the paper), or of their local contrast (`contrast.local_contrast`, as the hybrid matches)
+COST_IMAGES = ("raw", "contrast")
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "mvdepth-default.safetensors"
 
 
@@ -47,6 +50,7 @@ class ModelSettings:
     sampling: str = "pixel"  # "authors": their (u - W/2)/(W/2) + align_corners=True convention
     source: str = "mvdepth"
     cost_rank: int | None = None  # planes mixed into this many channels before the entry convolution
+    cost_images: str = "raw"  # the images the cost volume differences: "raw" (normalised) | "contrast" (COST_IMAGES)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelSettings":
@@ -76,7 +80,9 @@ class ModelSettings:
                                               and 1 <= self.cost_rank <= self.n_planes),
                    f"cost_rank {self.cost_rank!r} must be empty or a whole number in 1..n_planes"),
                   (self.color_order in ("rgb", "bgr"), f"color_order {self.color_order!r} must be 'rgb' or 'bgr'"),
-                  (self.sampling in ("pixel", "authors"), f"sampling {self.sampling!r} must be 'pixel' or 'authors'"))
+                  (self.sampling in ("pixel", "authors"), f"sampling {self.sampling!r} must be 'pixel' or 'authors'"),
+                  (self.cost_images in COST_IMAGES,
+                   f"cost_images {self.cost_images!r} must be one of {', '.join(map(repr, COST_IMAGES))}"))
         return next((why for ok, why in checks if not ok), None)
 
 

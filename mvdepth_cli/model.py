@@ -10,6 +10,8 @@ from a trained one with the same outputs to within the cost volume's energy outs
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -120,6 +122,21 @@ def factor_cost_input(model: MVDepthNet, cost_samples_nd: torch.Tensor, rank: in
     state["cost_reduce.weight"] = u.T.float()[:, :, None, None].contiguous()
     out.load_state_dict(state)
     return out.eval()
+
+
+@torch.no_grad()
+def scale_cost_input(model: MVDepthNet, factor: float) -> MVDepthNet:
+    """`model` (in place) computing on `factor` x its cost volume what it computed on the volume
+    before: the weights that read the cost (the 1x1 reduction where factored, else the entry
+    convolution's cost channels) times `factor`. For a network moved to a new cost input, scaled
+    by the ratio of the inputs' mean costs."""
+    if not (math.isfinite(factor) and factor > 0):
+        raise ValueError(f"the cost scale must be finite and > 0, got {factor}")
+    if model.cost_rank is not None:
+        model.cost_reduce.weight.mul_(factor)
+    else:
+        model.conv1[0].weight[:, 3:].mul_(factor)
+    return model
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -23,7 +23,7 @@ from .hardware import PRECISIONS, resolve_precision
 from .inference import InferenceNetwork, optimize_for_inference
 from .methods import (DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, HYBRID_RULE, HYBRID_SIZE, METHODS, NETWORK_METHODS,
                       DepthMethod, Hybrid, make_method)
-from .views import prepare_views
+from .views import network_cost_images, prepare_views
 
 # the names importers take from here (the methods' constants live in `methods`)
 __all__ = ["DEFAULT_METHOD", "HYBRID_CLEAN", "HYBRID_NOISY", "HYBRID_RULE", "HYBRID_SIZE",
@@ -141,14 +141,18 @@ class Predictor:
                           "unobservable and the result is a guess", NoBaselineWarning, stacklevel=3)
         w, h = self.net_width, self.net_height
         imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, self.settings.sampling)
-        imgs = self.depth_method.matched_images(imgs)  # the network's: as they are
+        # the network's images as its settings say (the reference as it is goes beside the volume),
+        # a classical method's as it matches them
+        cost_imgs = network_cost_images(self.settings, imgs) if self.depth_method.uses_network else \
+            self.depth_method.matched_images(imgs)
+        ref = imgs[0] if self.depth_method.uses_network else cost_imgs[0]
         if self.device.type == "cuda":
             to_t = lambda a: torch.from_numpy(a).to(self.device).permute(2, 0, 1)  # noqa: E731
-            cost = cost_volume_torch(to_t(imgs[0])[None], torch.stack([to_t(m) for m in imgs[1:]])[None],
+            cost = cost_volume_torch(to_t(cost_imgs[0])[None], torch.stack([to_t(m) for m in cost_imgs[1:]])[None],
                                      torch.from_numpy(np.stack(homs)).to(self.device)[None])[0]
-            return imgs[0], cost
-        return imgs[0], cost_volume_fast(imgs[0], imgs[1:], homs, threads=threads or self.threads,
-                                         planes_last=self.depth_method.uses_network)
+            return ref, cost
+        return ref, cost_volume_fast(cost_imgs[0], cost_imgs[1:], homs, threads=threads or self.threads,
+                                     planes_last=self.depth_method.uses_network)
 
     def _inputs(self, ref_rgb: np.ndarray, meas_rgbs: Sequence[np.ndarray], K: np.ndarray | Sequence[np.ndarray],
                 ref_c2w: np.ndarray, meas_c2ws: Sequence[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -65,6 +65,7 @@ def model_info(predictor: Predictor, weights: str | Path | None, own_predictor: 
         digest = _sha256_16(path) if path is not None and path.is_file() else None
         info.update(weights=None if path is None else ("default" if path == DEFAULT_WEIGHTS else path.name),
                     weights_sha256=digest, source=s.source, width=s.width, cost_rank=s.cost_rank,
+                    cost_images=s.cost_images,
                     precision=predictor.precision,
                     precision_reason=predictor.precision_reason)
     info.update(predictor.method_info())  # the method's own settings (`methods.DepthMethod.info`)

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from .checkpoint import ModelSettings
+from .contrast import CONTRAST_SIGMA_PX, local_contrast
 from .cost_volume import authors_sampling, normalize_image
 from .geometry import inverse_depth_planes, plane_homographies, relative_pose, scale_intrinsics
 
@@ -44,3 +45,13 @@ def prepare_views(settings: ModelSettings, rgbs: Sequence[np.ndarray], Ks: Seque
     if sampling == "authors":
         homs = [authors_sampling(H, w, h) for H in homs]
     return imgs, homs
+
+
+def network_cost_images(settings: ModelSettings, imgs_hw3: list[np.ndarray]) -> list[np.ndarray]:
+    """The images (normalised, reference first, at the network size) whose absolute differences make
+    the network's cost volume: as they are, or for `cost_images` "contrast" their local contrast
+    (`contrast.local_contrast`, its sigma scaled from 320 px wide to the images' width)."""
+    if settings.cost_images == "raw":
+        return imgs_hw3
+    sigma_px = CONTRAST_SIGMA_PX * imgs_hw3[0].shape[1] / 320.0
+    return [local_contrast(img, sigma_px) for img in imgs_hw3]

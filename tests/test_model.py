@@ -108,3 +108,20 @@ def test_factored_cost_input_is_exact_for_costs_in_its_subspace() -> None:
         factor_cost_input(small, cost.flatten(2)[0].T, 2)
     with pytest.raises(ValueError, match="cost_rank"):
         MVDepthNet(n_planes=16, width=0.125, cost_rank=17)
+
+
+@pytest.mark.parametrize("cost_rank", [None, 4])
+def test_scaled_cost_input_on_a_scaled_volume_gives_the_same_outputs(cost_rank) -> None:
+    from mvdepth_cli.model import MVDepthNet, scale_cost_input
+
+    torch.manual_seed(2)
+    net = MVDepthNet(n_planes=16, width=0.125, cost_rank=cost_rank).eval()
+    ref, cost = torch.randn(1, 3, 32, 32), torch.rand(1, 16, 32, 32)
+    with torch.no_grad():
+        before = net(ref, cost)
+        scaled = scale_cost_input(net, 0.25)
+        after = scaled(ref, 4.0 * cost)
+    for a, b in zip(before, after):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="finite and > 0"):
+        scale_cost_input(net, 0.0)

@@ -502,6 +502,9 @@ def test_summary_names_the_default_method_and_the_precision_chosen(reference) ->
     assert model["hybrid_cost"] == "auto" and model["hybrid_coarse"] == "auto"
     assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")
     assert model["mvdepth_version"] == __version__ and len(model["weights_sha256"]) == 16  # side by side
+    from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, load_model
+
+    assert model["cost_images"] == load_model(DEFAULT_WEIGHTS)[1].cost_images  # what its cost volume differences
 
 
 def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> None:

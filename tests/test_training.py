@@ -130,8 +130,10 @@ def test_sampler_resumes_the_same_stream_and_groups_repeats():
     assert not {i for _, i in ranks[0]} & {i for _, i in ranks[1]}
 
 
-@pytest.mark.parametrize("sampling, color_order, mean, std", [("pixel", "rgb", 81.0, 35.0), ("authors", "bgr", 90.0, 40.0)])
-def test_training_cost_volume_equals_the_predictors(tmp_path, sampling, color_order, mean, std):
+@pytest.mark.parametrize("sampling, color_order, mean, std, cost_images",
+                         [("pixel", "rgb", 81.0, 35.0, "raw"), ("authors", "bgr", 90.0, 40.0, "raw"),
+                          ("pixel", "rgb", 81.0, 35.0, "contrast")])
+def test_training_cost_volume_equals_the_predictors(tmp_path, sampling, color_order, mean, std, cost_images):
     # one preparation for both (`views.prepare_views`): a model is trained on the volumes it is run on,
     # whatever the checkpoint's sampling convention and normalisation
     from conftest import plane_scene
@@ -143,12 +145,44 @@ def test_training_cost_volume_equals_the_predictors(tmp_path, sampling, color_or
 
     ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=64, width=96)
     settings = ModelSettings(width=0.0625, net_width_px=96, net_height_px=64, sampling=sampling,
-                             color_order=color_order, mean=mean, std=std)
+                             color_order=color_order, mean=mean, std=std, cost_images=cost_images)
     weights = save_model(tmp_path / "w.safetensors", MVDepthNet(64, 0.0625), settings)
     predictor = Predictor(weights=weights, method="network", threads=1)
     ref_n, cost_dhw = predictor.cost_volume(ref, meas, K, world_T_ref, poses)
     sample = PosedSample(ref, meas, K, [K] * len(meas), world_T_ref, poses, np.full((64, 96), 2.0, np.float32))
-    cfg = SampleConfig(width=96, height=64, color_order=color_order, mean=mean, std=std, sampling=sampling)
+    cfg = SampleConfig(width=96, height=64, color_order=color_order, mean=mean, std=std, sampling=sampling,
+                       cost_images=cost_images)
     tensors = make_training_tensors(sample, cfg, rng=None)
     np.testing.assert_allclose(tensors["ref"].numpy(), ref_n.transpose(2, 0, 1), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(tensors["cost"].float().numpy(), np.ascontiguousarray(cost_dhw), rtol=1e-3, atol=1e-3)
+
+
+def test_a_contrast_cost_volume_differences_the_images_local_contrast():
+    # the network's cost over contrast: the volume of `contrast.local_contrast` of the normalised
+    # images (sigma scaled from 320 px to the network's width); the reference beside it as it is
+    from conftest import plane_scene
+
+    from mvdepth_cli.checkpoint import ModelSettings
+    from mvdepth_cli.contrast import CONTRAST_SIGMA_PX, local_contrast
+    from mvdepth_cli.cost_volume import cost_volume_fast
+    from mvdepth_cli.views import network_cost_images, prepare_views
+
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=64, width=96)
+    raw = ModelSettings(net_width_px=96, net_height_px=64)
+    imgs, homs = prepare_views(raw, [ref, *meas], [K] * 3, [world_T_ref, *poses])
+    assert network_cost_images(raw, imgs) is imgs
+    contrast = network_cost_images(ModelSettings(net_width_px=96, net_height_px=64, cost_images="contrast"), imgs)
+    for img, c in zip(imgs, contrast):
+        np.testing.assert_array_equal(c, local_contrast(img, CONTRAST_SIGMA_PX * 96 / 320))
+    cost = cost_volume_fast(contrast[0], contrast[1:], homs)
+    raw_cost = cost_volume_fast(imgs[0], imgs[1:], homs)
+    # the plane at 2 m still wins where the images have texture, over either images
+    inv = 1.0 / 2.0
+    from mvdepth_cli.geometry import inverse_depth_planes
+
+    planes = inverse_depth_planes(64, 0.5, 50.0)
+    k = int(np.argmin(np.abs(planes - inv)))
+    for c in (cost, raw_cost):
+        won = np.abs(np.argmin(c[:, 8:-8, 8:-8], axis=0) - k) <= 1
+        assert won.mean() > 0.9
+    assert ModelSettings(cost_images="edges").problem() is not None

@@ -185,6 +185,14 @@ def test_init_from_an_unfactored_checkpoint_factors_it_and_trains(tmp_path):
     assert settings.cost_rank == 8 and model.cost_reduce.weight.shape == (8, 64, 1, 1)
     config = json.loads((small / "config.json").read_text())
     assert config["cost_rank"] == 8 and config["synthetic_clean"] == 0.5 and config["synthetic_wide"] == 0.25
+    # a new cost input from the same weights: saved with them, the run's volumes made of it
+    contrast = tmp_path / "contrast"
+    r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(contrast), "--iterations", "1", "--val-every", "1",
+                                 "--checkpoint-every", "1", "--init", str(small / "last.safetensors"),
+                                 "--cost-rank", "8", "--cost-images", "contrast"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert load_model(contrast / "last.safetensors")[1].cost_images == "contrast"
+    assert json.loads((contrast / "config.json").read_text())["settings"]["cost_images"] == "contrast"
     # a factored checkpoint is not unfactored
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(tmp_path / "back"), "--iterations", "1",
                                  "--init", str(small / "last.safetensors")])

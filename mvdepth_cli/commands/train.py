@@ -97,7 +97,7 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
 # --checkpoint-every, --val-every and --quiet may change)
 FIXED_ON_RESUME = ("data", "synthetic", "batch_size", "lr", "planes", "width", "size", "val_fraction", "val_max",
                    "seed", "plateau_after", "patience", "synthetic_meas", "repeats", "synthetic_clean",
-                   "synthetic_wide", "cost_rank")
+                   "synthetic_wide", "cost_rank", "cost_images")
 AUGMENT_FLAGS = {"no_photometric": "photometric", "no_depth_range": "depth_range", "no_flip": "flips",
                  "no_zoom": "zoom"}
 
@@ -199,6 +199,11 @@ def _range(value: str) -> tuple[int, int]:
               help="Mix the cost volume's planes into this many channels (a 1x1 convolution) before the 7x7 entry "
                    "convolution: ~40 %% fewer FLOPs at 16. With --init of an unfactored checkpoint, starts from its "
                    "weights factored by the principal directions of the training cost volumes.")
+@click.option("--cost-images", type=click.Choice(["raw", "contrast"]), default=None,
+              help="What the network's cost volume differences: the normalised images as they are (the paper's), "
+                   "or their local contrast (what the hybrid matches; gain and offset changes cancel). Default: "
+                   "the --init checkpoint's, else raw. A change from the --init's starts from its weights with "
+                   "the cost input scaled to the new volume's mean.")
 @click.option("--no-photometric", is_flag=True, help="Switch off photometric augmentation.")
 @click.option("--no-depth-range", is_flag=True, help="Switch off depth-range augmentation.")
 @click.option("--no-flip", is_flag=True, help="Switch off flip augmentation.")
@@ -207,8 +212,8 @@ def _range(value: str) -> tuple[int, int]:
 def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, overwrite, set_lr,
             val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
-            synthetic_clean, synthetic_wide, cost_rank, no_photometric, no_depth_range, no_flip, no_zoom,
-            quiet) -> None:
+            synthetic_clean, synthetic_wide, cost_rank, cost_images, no_photometric, no_depth_range, no_flip,
+            no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
 
     Example: mvdepth train --synthetic 200000 --out runs/small --width 0.25 --size 160x128 --precision bf16
@@ -222,8 +227,8 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
         explicit = {name for name in names if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
         chosen = resume_options(out, given, explicit)
         data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
-            synthetic_meas, repeats, synthetic_clean, synthetic_wide, cost_rank, no_photometric, no_depth_range, \
-            no_flip, no_zoom = \
+            synthetic_meas, repeats, synthetic_clean, synthetic_wide, cost_rank, cost_images, no_photometric, \
+            no_depth_range, no_flip, no_zoom = \
             (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
@@ -235,6 +240,7 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
                       seed=seed, checkpoint_every=checkpoint_every, val_every=val_every, plateau_after=plateau_after,
                       patience=patience, synthetic_meas=synthetic_meas, repeats=repeats,
                       synthetic_clean=synthetic_clean, synthetic_wide=synthetic_wide, cost_rank=cost_rank,
+                      cost_images=cost_images,
                       augment=AugmentConfig(photometric=not no_photometric, depth_range=not no_depth_range,
                                             flips=not no_flip, zoom=not no_zoom),
                       progress=not quiet)

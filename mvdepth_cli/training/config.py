@@ -36,5 +36,6 @@ class TrainConfig:
     synthetic_clean: float = 0.0  # share of generated samples rendered without sensor effects
     synthetic_wide: float = 0.0  # share of generated samples with WIDE_BASELINE_SCALE x the baselines
     cost_rank: int | None = None  # MVDepthNet(cost_rank=): planes mixed into r channels before conv1
+    cost_images: str | None = None  # ModelSettings.cost_images; None: the --init checkpoint's, else "raw"
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     progress: bool = True

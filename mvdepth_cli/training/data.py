@@ -16,7 +16,7 @@ from torch.utils.data import Dataset, Sampler
 from ..checkpoint import ModelSettings
 from ..cost_volume import IMAGE_MEAN, IMAGE_STD, cost_volume_fast
 from ..geometry import scale_intrinsics
-from ..views import prepare_views
+from ..views import network_cost_images, prepare_views
 from .augment import AugmentConfig, geometric, photometric, scale_depth_range
 
 
@@ -65,12 +65,14 @@ class SampleConfig:
     mean: float = IMAGE_MEAN  # the model's normalisation and sampling convention (`checkpoint.ModelSettings`)
     std: float = IMAGE_STD
     sampling: str = "pixel"
+    cost_images: str = "raw"
 
     def settings(self) -> ModelSettings:
         """The model settings these samples are made for (what `views.prepare_views` reads)."""
         return ModelSettings(n_planes=self.n_planes, min_depth=self.min_depth, max_depth=self.max_depth,
                              net_width_px=self.width, net_height_px=self.height, color_order=self.color_order,
-                             mean=self.mean, std=self.std, sampling=self.sampling)
+                             mean=self.mean, std=self.std, sampling=self.sampling,
+                             cost_images=self.cost_images)
 
 
 def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Generator | None) -> dict[str, torch.Tensor]:
@@ -92,8 +94,9 @@ def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Gene
     # the same preparation as inference (`Predictor.cost_volume`): normalisation and sampling of the settings
     imgs, homs = prepare_views(cfg.settings(), [ref_rgb, *meas_rgbs], [s.K_ref, *s.K_meas],
                                [world_T_ref, *world_T_meas])
-    ref_n, meas_n = imgs[0], imgs[1:]
-    cost_dhw = torch.from_numpy(cost_volume_fast(ref_n, meas_n, homs))
+    ref_n = imgs[0]
+    cost_imgs = network_cost_images(cfg.settings(), imgs)
+    cost_dhw = torch.from_numpy(cost_volume_fast(cost_imgs[0], cost_imgs[1:], homs))
     valid = np.isfinite(depth_m) & (depth_m > 0)
     # The planes span [min_depth, max_depth]: ground truth outside is clamped to the range (paper supp. 2).
     gt_inv = np.where(valid, 1.0 / np.clip(np.where(valid, depth_m, 1.0), cfg.min_depth, cfg.max_depth), 0.0)

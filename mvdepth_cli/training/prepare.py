@@ -9,7 +9,7 @@ import torch
 
 from ..checkpoint import ModelSettings, load_model
 from ..errors import MvdepthError
-from ..model import MVDepthNet, factor_cost_input
+from ..model import MVDepthNet, factor_cost_input, scale_cost_input
 from .config import TrainConfig
 from .data import SampleConfig, SampleSet
 from .sources import SYNTHETIC_VAL_SEED_OFFSET, SyntheticSource
@@ -44,7 +44,7 @@ def datasets(cfg: TrainConfig, settings: ModelSettings) -> tuple[SampleSet, Samp
     """(training, validation) sample sets: the --data folders, else --synthetic scenes (a share held out)."""
     w, h = cfg.size
     scfg = SampleConfig(w, h, cfg.planes, settings.min_depth, settings.max_depth, settings.color_order, cfg.augment,
-                        settings.mean, settings.std, settings.sampling)
+                        settings.mean, settings.std, settings.sampling, settings.cost_images)
     if cfg.data:
         from .real import real_datasets  # noqa: PLC0415 (reads folders only when asked)
 
@@ -80,7 +80,7 @@ def initial_model(cfg: TrainConfig) -> tuple[MVDepthNet, ModelSettings]:
     if w % 32 or h % 32:
         raise MvdepthError(f"--size {w}x{h}: width and height must be multiples of 32")
     settings = ModelSettings(width=cfg.width, n_planes=cfg.planes, net_width_px=w, net_height_px=h,
-                             cost_rank=cfg.cost_rank)
+                             cost_rank=cfg.cost_rank, cost_images=cfg.cost_images or "raw")
     model = MVDepthNet(cfg.planes, cfg.width, cfg.cost_rank)
     if cfg.init is None or cfg.resume:
         return model, settings
@@ -93,6 +93,12 @@ def initial_model(cfg: TrainConfig) -> tuple[MVDepthNet, ModelSettings]:
             raise MvdepthError(f"{cfg.init}: checkpoint has cost_rank={init_settings.cost_rank}; the run asks for "
                                f"{cfg.cost_rank} (a factored network is not unfactored)")
         init_model = factor_cost_input(init_model, cost_samples(cfg, init_settings), cfg.cost_rank)
+    cost_images = cfg.cost_images or init_settings.cost_images
+    if cost_images != init_settings.cost_images:
+        # a new cost input: scaled so that the entry convolution sees costs of the size it was trained on
+        before = cost_samples(cfg, init_settings).mean()
+        after = cost_samples(cfg, ModelSettings(**{**asdict(init_settings), "cost_images": cost_images})).mean()
+        init_model = scale_cost_input(init_model, float(before / after))
     model.load_state_dict(init_model.state_dict())
     return model, ModelSettings(**{**asdict(init_settings), "net_width_px": w, "net_height_px": h,
-                                   "cost_rank": cfg.cost_rank})
+                                   "cost_rank": cfg.cost_rank, "cost_images": cost_images})
