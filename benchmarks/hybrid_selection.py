@@ -42,6 +42,7 @@ from tqdm import tqdm
 from mvdepth_cli import classical, occlusion, refine
 from mvdepth_cli.methods import CONTRAST_SPREAD, HYBRID_RULE, matched_images
 from mvdepth_cli.metrics import depth_metrics
+from mvdepth_cli.training import augment
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE, SceneGenerator
 
@@ -80,6 +81,10 @@ FILL_TIGHT = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, tol, 1) for tol in (0.0, 
 # in pixels). With two measurement frames they are that rule exactly (the check needs one), so run
 # them on one-frame kinds.
 LR = [(3, 2.0, 8.0, None, "contrast", 15, 3.0, 0.01, 1, px) for px in (0.5, 1.0, 2.0)]
+# `--fast` adds these: the shipped rule's fill (1 %, rank 1) after a narrower coarse stage (+-7,
+# +-10 planes at 160x128) or none (the sixth entry 0: +-3 planes at 320x256 only), for a network
+# whose estimate is close enough that the coarse stage's reach buys little (cheaper refinement)
+FAST = [(3, 2.0, 8.0, None, "contrast", c, 3.0, 0.01, 1) for c in (0, 7, 10, 15)]
 # `--low-penalties` adds these: where the images match exactly, less smoothing is more precise on
 # generated scenes (an experiment, not the shipped rule: MODEL_CARD.md, "Low penalties")
 LOW_PENALTIES = [(7, 0.5, 2.0, 0.5), (7, 0.5, 2.0, 0.3), (7, 0.5, 3.0, 0.5), (7, 0.5, 4.0, 0.5), (7, 1.0, 4.0, 0.5),
@@ -94,6 +99,7 @@ OPTIONAL_CANDIDATES = {
     "smooth": (SMOOTH, "also that rule with higher penalties (`SMOOTH`), for tiers of noisier images"),
     "fill": (FILL, "also that rule with the fill of pixels no measurement frame sees (`FILL`)"),
     "fill-tight": (FILL_TIGHT, "also the fill with tolerances below 2 %% (`FILL_TIGHT`)"),
+    "fast": (FAST, "also the fill after a narrower coarse stage or none (`FAST`)"),
     "lr": (LR, "also the fill with a left-right check for one measurement frame (`LR`; one-frame kinds)"),
 }
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
@@ -109,13 +115,9 @@ POSE_NOISE = {"+pose": (0.2, 0.005), "+pose3": (0.6, 0.015)}
 
 
 def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple[float, float]) -> np.ndarray:
-    """The pose with a small random error (`noise`: degrees, metres per axis, one sigma): rotation
-    about a random axis, Gaussian per-axis translation."""
-    rvec = np.deg2rad(rng.normal(0.0, noise[0], 3))
-    delta = np.eye(4)
-    delta[:3, :3] = cv2.Rodrigues(rvec)[0]
-    delta[:3, 3] = rng.normal(0.0, noise[1], 3)
-    return world_T_cam @ delta
+    """The pose with a small random error (`noise`: degrees, metres per axis, one sigma):
+    `training.augment.perturb_pose`, the training's pose noise."""
+    return augment.perturb_pose(world_T_cam, rng, *noise)
 
 
 def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0,
@@ -157,8 +159,9 @@ def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np
 
 
 def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: list[tuple],
-               sgm_contrast: Predictor | None = None) -> list[dict]:
-    """Per scene: the residual, and the metrics of the network, SGM and every fixed candidate."""
+               sgm_contrast: Predictor | None = None, weights: Path | None = None) -> list[dict]:
+    """Per scene: the residual, and the metrics of the network (`net`, of `weights`), SGM and every
+    fixed candidate."""
     gen = kind_generator(kind)
     rows = []
     for i in tqdm(range(n), desc=kind, unit="scene"):
@@ -192,7 +195,7 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
                 assert fill_rank == HYBRID_RULE[0].fill_rank, "Predictor takes the rule's fill rank"
                 if name not in WHOLE_METHODS:
                     WHOLE_METHODS[name] = Predictor(
-                        method="hybrid", threads=sgm.threads, hybrid_window=window, hybrid_p2=p2, hybrid_band=band,
+                        weights=weights, method="hybrid", threads=sgm.threads, hybrid_window=window, hybrid_p2=p2, hybrid_band=band,
                         sgm_p1=p1, hybrid_cost=cost, hybrid_coarse=coarse, hybrid_sub_px=sub_px or 0,
                         hybrid_fill=fill_tol, hybrid_lr_px=lr_px)
                 row[name] = metrics(WHOLE_METHODS[name].estimate(*args)[0])
@@ -207,7 +210,7 @@ def scene_rows(kind: str, n: int, net: Predictor, sgm: Predictor, candidates: li
             else:
                 out = refine.hybrid_refine(*((imgs[0], imgs[1:]) if ad else (contrast_imgs[0], contrast_imgs[1:])),
                                            homs, sgm.inv_depths, prior, spread if ad else CONTRAST_SPREAD, window, p1,
-                                           p2, band=band)
+                                           p2, band=band, sub_px=sub_px)
             refined[key] = out
             if fill_tol is not None:
                 out = occlusion.fill_unseen(out, sgm.inv_depths, homs, [img.shape[:2] for img in imgs[1:]], fill_tol,
@@ -286,6 +289,9 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=60)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="The network's checkpoint (default: the shipped model). --rows of another network's "
+                             "run must not be given with it.")
     parser.add_argument("--rows", type=Path, default=None,
                         help="Per-scene metrics: read from this file where it has them (the rules only are "
                              "redone), the missing kinds run and added to it.")
@@ -310,10 +316,11 @@ def main() -> None:
                if not any(r["kind"] == kind and all(n in r for n in fixed) for r in rows)]
     rows = [r for r in rows if r["kind"] not in missing]
     if missing:
-        net = Predictor(method="network", threads=args.threads)
+        net = Predictor(weights=args.weights, method="network", threads=args.threads)
         sgm = Predictor(method="sgm", threads=args.threads)
         sgm_contrast = Predictor(method="sgm", sgm_cost="contrast", threads=args.threads)
-        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates, sgm_contrast)]
+        rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates, sgm_contrast,
+                                                                  args.weights)]
         if args.rows:
             args.rows.write_text(json.dumps(rows))
     table: dict[str, dict[str, list[float]]] = {}

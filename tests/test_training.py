@@ -186,3 +186,43 @@ def test_a_contrast_cost_volume_differences_the_images_local_contrast():
         won = np.abs(np.argmin(c[:, 8:-8, 8:-8], axis=0) - k) <= 1
         assert won.mean() > 0.9
     assert ModelSettings(cost_images="edges").problem() is not None
+
+
+def test_pose_noise_has_the_sigmas_it_is_given_and_draws_nothing_when_off():
+    from mvdepth_cli.geometry import is_rigid
+    from mvdepth_cli.training.augment import noisy_poses, perturb_pose
+
+    rng = np.random.default_rng(0)
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    np.testing.assert_allclose(perturb_pose(T, rng, 0.0, 0.0), T)
+    draws = [perturb_pose(T, rng, 0.5, 0.01) for _ in range(4000)]
+    assert all(is_rigid(D) for D in draws[:50])
+    # a Gaussian of sigma s per axis: E|t|^2 = 3 s^2, and for small angles E|angle|^2 = 3 s^2
+    t_err = np.array([np.sum((D[:3, 3] - T[:3, 3]) ** 2) for D in draws])
+    angle = np.array([np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))) for D in draws])
+    assert abs(t_err.mean() / (3 * 0.01 ** 2) - 1) < 0.06
+    assert abs((angle ** 2).mean() / (3 * 0.5 ** 2) - 1) < 0.06
+    poses = noisy_poses([T, T], np.random.default_rng(1), (0.6, 0.015))
+    assert len(poses) == 2 and not np.allclose(poses[0], T)
+
+
+def test_pose_noise_changes_the_training_volume_only_when_asked():
+    from conftest import plane_scene
+
+    from mvdepth_cli.training.augment import AugmentConfig
+    from mvdepth_cli.training.data import PosedSample, SampleConfig, make_training_tensors
+
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=64, width=96)
+    sample = PosedSample(ref, meas, K, [K] * len(meas), world_T_ref, poses, np.full((64, 96), 2.0, np.float32))
+    quiet = AugmentConfig(photometric=False, depth_range=False, flips=False, zoom=False)
+    off = make_training_tensors(sample, SampleConfig(width=96, height=64, augment=quiet), np.random.default_rng(3))
+    rng = np.random.default_rng(3)
+    again = make_training_tensors(sample, SampleConfig(width=96, height=64, augment=quiet), rng)
+    assert rng.bit_generator.state == np.random.default_rng(3).bit_generator.state  # nothing drawn: runs resume alike
+    torch.testing.assert_close(off["cost"], again["cost"])
+    noisy = AugmentConfig(photometric=False, depth_range=False, flips=False, zoom=False, pose_noise=1.0,
+                          pose_noise_max=(2.0, 0.05))
+    on = make_training_tensors(sample, SampleConfig(width=96, height=64, augment=noisy), np.random.default_rng(3))
+    assert (on["cost"].float() - off["cost"].float()).abs().mean() > 0.01
+    torch.testing.assert_close(on["gt_inv"], off["gt_inv"])  # the depth is the true one

@@ -139,7 +139,9 @@ def test_resume_takes_the_runs_options_and_refuses_conflicting_ones(tmp_path):
     assert CliRunner().invoke(cli, args).exit_code == 0
     config = (out / "config.json").read_text()
     for extra, needle in ((["--lr", "0.5"], "--lr 0.5"), (["--size", "96x64"], "--size (96, 64)"),
-                          (["--width", "0.125"], "--width 0.125"), (["--no-flip"], "--no-flip True")):
+                          (["--width", "0.125"], "--width 0.125"), (["--no-flip"], "--no-flip True"),
+                          (["--pose-noise", "0.5"], "--pose-noise 0.5"),
+                          (["--cost-images", "contrast"], "--cost-images 'contrast'")):
         r = CliRunner().invoke(cli, [*args, "--resume", *extra])
         assert r.exit_code != 0 and "Traceback" not in r.output and needle in r.output, r.output
         assert "the run has" in r.output and len(r.output.strip().splitlines()) == 1

@@ -125,6 +125,8 @@ def resume_options(out: Path, given: dict, explicit: set[str]) -> dict:
     recorded = {name: saved[name] for name in FIXED_ON_RESUME if name in saved}
     recorded.update({flag: not saved["augment"][key] for flag, key in AUGMENT_FLAGS.items()
                      if key in saved.get("augment", {})})
+    if "pose_noise" in saved.get("augment", {}):
+        recorded["pose_noise"] = saved["augment"]["pose_noise"]
     for name, value in recorded.items():
         if name == "data":
             value = [Path(v) for v in value]
@@ -204,6 +206,10 @@ def _range(value: str) -> tuple[int, int]:
                    "or their local contrast (what the hybrid matches; gain and offset changes cancel). Default: "
                    "the --init checkpoint's, else raw. A change from the --init's starts from its weights with "
                    "the cost input scaled to the new volume's mean.")
+@click.option("--pose-noise", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
+              help="Share of samples whose measurement poses carry a tracker's error when the cost volume is "
+                   "built (sigmas up to 0.6 degrees and 15 mm per axis, drawn per sample; the images stay those of "
+                   "the true poses): teaches the network the poses of SLAM and VIO systems.")
 @click.option("--no-photometric", is_flag=True, help="Switch off photometric augmentation.")
 @click.option("--no-depth-range", is_flag=True, help="Switch off depth-range augmentation.")
 @click.option("--no-flip", is_flag=True, help="Switch off flip augmentation.")
@@ -212,8 +218,8 @@ def _range(value: str) -> tuple[int, int]:
 def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, overwrite, set_lr,
             val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
-            synthetic_clean, synthetic_wide, cost_rank, cost_images, no_photometric, no_depth_range, no_flip,
-            no_zoom, quiet) -> None:
+            synthetic_clean, synthetic_wide, cost_rank, cost_images, pose_noise, no_photometric, no_depth_range,
+            no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
 
     Example: mvdepth train --synthetic 200000 --out runs/small --width 0.25 --size 160x128 --precision bf16
@@ -222,13 +228,13 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
 
     if resume:
         ctx = click.get_current_context()
-        names = (*FIXED_ON_RESUME, *AUGMENT_FLAGS)
+        names = (*FIXED_ON_RESUME, *AUGMENT_FLAGS, "pose_noise")
         given = {name: ctx.params[name] for name in names}
         explicit = {name for name in names if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
         chosen = resume_options(out, given, explicit)
         data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
             synthetic_meas, repeats, synthetic_clean, synthetic_wide, cost_rank, cost_images, no_photometric, \
-            no_depth_range, no_flip, no_zoom = \
+            no_depth_range, no_flip, no_zoom, pose_noise = \
             (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
@@ -242,7 +248,7 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
                       synthetic_clean=synthetic_clean, synthetic_wide=synthetic_wide, cost_rank=cost_rank,
                       cost_images=cost_images,
                       augment=AugmentConfig(photometric=not no_photometric, depth_range=not no_depth_range,
-                                            flips=not no_flip, zoom=not no_zoom),
+                                            flips=not no_flip, zoom=not no_zoom, pose_noise=pose_noise),
                       progress=not quiet)
     best = train(cfg)
     click.echo(f"best model: {best}")

@@ -3,12 +3,15 @@
 - photometric: brightness, contrast, colour and noise on each image before the cost volume;
 - depth range: ground-truth depth and camera translations scaled together by U(0.5, 1.5);
 - geometric: random horizontal / vertical flips and a zoom in [1.0, 1.2] applied together to the
-  cost volume, the reference image and the ground truth (cropped back to size).
+  cost volume, the reference image and the ground truth (cropped back to size);
+- pose noise (ours, off by default): for a share of the samples, the measurement poses the cost
+  volume is built with carry an error like a tracker's (the images stay those of the true poses).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -22,6 +25,8 @@ class AugmentConfig:
     zoom: bool = True
     depth_scale_range: tuple[float, float] = (0.5, 1.5)
     zoom_range: tuple[float, float] = (1.0, 1.2)
+    pose_noise: float = 0.0  # share of samples whose measurement poses are perturbed (`noisy_poses`)
+    pose_noise_max: tuple[float, float] = (0.6, 0.015)  # (degrees, metres per axis): the largest sigmas
 
 
 def photometric(rgb_hw3: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -45,6 +50,25 @@ def scale_depth_range(depth_m: np.ndarray, world_T_cams: list[np.ndarray], facto
         T2[:3, 3] *= factor
         scaled.append(T2)
     return depth_m * factor, scaled
+
+
+def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, rot_sigma_deg: float,
+                 trans_sigma_m: float) -> np.ndarray:
+    """The camera-to-world pose with a random error: a rotation of Gaussian angles (one sigma
+    `rot_sigma_deg` per axis) and a Gaussian translation (`trans_sigma_m` per axis), in the camera's frame."""
+    delta = np.eye(4)
+    delta[:3, :3] = cv2.Rodrigues(np.deg2rad(rng.normal(0.0, rot_sigma_deg, 3)))[0]
+    delta[:3, 3] = rng.normal(0.0, trans_sigma_m, 3)
+    return np.asarray(world_T_cam, np.float64) @ delta
+
+
+def noisy_poses(world_T_meas: list[np.ndarray], rng: np.random.Generator,
+                max_sigmas: tuple[float, float]) -> list[np.ndarray]:
+    """The measurement poses, each perturbed (`perturb_pose`) with sigmas u x `max_sigmas` (degrees,
+    metres), u ~ U(0, 1) once per sample: from a perfect tracker's to three times a good SLAM
+    system's (0.2 degrees, 5 mm) at the default."""
+    u = float(rng.uniform(0.0, 1.0))
+    return [perturb_pose(T, rng, u * max_sigmas[0], u * max_sigmas[1]) for T in world_T_meas]
 
 
 def flip(cost_dhw: torch.Tensor, ref_3hw: torch.Tensor, gt_1hw: torch.Tensor, horizontal: bool, vertical: bool):

@@ -17,7 +17,7 @@ from ..checkpoint import ModelSettings
 from ..cost_volume import IMAGE_MEAN, IMAGE_STD, cost_volume_fast
 from ..geometry import scale_intrinsics
 from ..views import network_cost_images, prepare_views
-from .augment import AugmentConfig, geometric, photometric, scale_depth_range
+from .augment import AugmentConfig, geometric, noisy_poses, photometric, scale_depth_range
 
 
 @dataclass
@@ -88,6 +88,8 @@ def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Gene
         factor = float(rng.uniform(*aug.depth_scale_range))
         depth_m, poses = scale_depth_range(depth_m, [world_T_ref, *world_T_meas], factor)
         world_T_ref, world_T_meas = poses[0], poses[1:]
+    if rng is not None and aug.pose_noise > 0 and rng.random() < aug.pose_noise:  # no draw when off: runs resume
+        world_T_meas = noisy_poses(list(world_T_meas), rng, aug.pose_noise_max)
     if rng is not None and aug.photometric and not s.clean:
         ref_rgb = photometric(ref_rgb, rng)
         meas_rgbs = [photometric(m, rng) for m in meas_rgbs]
