@@ -21,5 +21,6 @@ def command(onnx_path: Path, weights: Path | None) -> None:
 
     info = export_onnx(onnx_path, weights)
     s = info.settings
-    click.echo(f"exported the network ({s.n_planes} planes, {s.color_order.upper()} input, traced at "
+    over = ", its cost volume over local contrast (views.network_cost_images)" if s.cost_images == "contrast" else ""
+    click.echo(f"exported the network ({s.n_planes} planes, {s.color_order.upper()} input{over}, traced at "
                f"{info.size[0]}x{info.size[1]}) -> {onnx_path}")
