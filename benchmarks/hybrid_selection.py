@@ -5,7 +5,7 @@ Runs the shipped network once per scene (320x256, two measurement frames, scenes
 30,000,000 on: no training run, test or other benchmark uses them) in six kinds (`--kinds`): ordinary (sensor
 noise, blur, vignetting, exposure change, as in training), light (the same effects at 20 %:
 `SceneGenerator(sensor=0.2)`) and clean renderings, each also with the
-measurement poses perturbed as a SLAM or VIO system's are (`perturb_pose`: 0.2 degrees of rotation
+measurement poses perturbed as a SLAM or VIO system's are (`training.augment.perturb_pose`: 0.2 degrees of rotation
 and 5 mm of translation per axis, one sigma; the images rendered from the true poses; `--kinds` may
 add clean+pose3 and light+pose3, three times those errors, and ordinary-1, clean-1, light-1, one
 measurement frame instead of two: what is occluded in it has no view, and clean-wide, ordinary-wide,
@@ -114,12 +114,6 @@ LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median
 POSE_NOISE = {"+pose": (0.2, 0.005), "+pose3": (0.6, 0.015)}
 
 
-def perturb_pose(world_T_cam: np.ndarray, rng: np.random.Generator, noise: tuple[float, float]) -> np.ndarray:
-    """The pose with a small random error (`noise`: degrees, metres per axis, one sigma):
-    `training.augment.perturb_pose`, the training's pose noise."""
-    return augment.perturb_pose(world_T_cam, rng, *noise)
-
-
 def candidate_name(window: int, p1: float, p2: float, band: float | None, cost: str = "ad", coarse: int = 0,
                    sub_px: float | None = None, fill_tol: float | None = None, fill_rank: int = 1,
                    lr_px: float | None = None) -> str:
@@ -154,7 +148,7 @@ def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np
     meas_T = list(s.world_T_meas)
     if "+" in kind:
         rng = np.random.default_rng(seed)
-        meas_T = [perturb_pose(T, rng, POSE_NOISE[kind[kind.index("+"):]]) for T in meas_T]
+        meas_T = [augment.perturb_pose(T, rng, *POSE_NOISE[kind[kind.index("+"):]]) for T in meas_T]
     return s, meas_T
 
 

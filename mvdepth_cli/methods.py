@@ -16,6 +16,7 @@ import torch
 from .errors import MvdepthError
 
 if TYPE_CHECKING:
+    from .checkpoint import ModelSettings
     from .predictor import Predictor
 
 METHODS = ("network", "hybrid", "planesweep", "sgm")
@@ -112,9 +113,10 @@ class DepthMethod:
         """Inverse depth (H, W) float32 (1/m) at the network size from the normalised reference and its volume."""
         raise NotImplementedError
 
-    def matched_images(self, imgs_hw3: list[np.ndarray]) -> list[np.ndarray]:
+    def matched_images(self, imgs_hw3: list[np.ndarray], settings: ModelSettings) -> list[np.ndarray]:
         """The images (normalised, reference first) whose absolute differences make this method's
-        cost volume: as they are, unless the method matches something else."""
+        cost volume (`settings`: the predictor's model settings): as they are, unless the method
+        matches something else."""
         return imgs_hw3
 
     def refine(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
@@ -133,6 +135,12 @@ class Network(DepthMethod):
 
     name: ClassVar[str] = "network"
     uses_network: ClassVar[bool] = True
+
+    def matched_images(self, imgs_hw3: list[np.ndarray], settings: ModelSettings) -> list[np.ndarray]:
+        """The network's: what its checkpoint was trained on (`views.network_cost_images`)."""
+        from .views import network_cost_images  # noqa: PLC0415
+
+        return network_cost_images(settings, imgs_hw3)
 
     def infer(self, predictor: Predictor, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,
               threads: int | None) -> np.ndarray:
@@ -346,7 +354,7 @@ class SGM(DepthMethod):
         if self.cost not in HYBRID_COSTS:
             raise MvdepthError(f"sgm cost must be one of {', '.join(HYBRID_COSTS)}, got {self.cost!r}")
 
-    def matched_images(self, imgs_hw3: list[np.ndarray]) -> list[np.ndarray]:
+    def matched_images(self, imgs_hw3: list[np.ndarray], settings: ModelSettings) -> list[np.ndarray]:
         return matched_images(imgs_hw3, self.cost)
 
     def infer(self, predictor: Predictor, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray | torch.Tensor,

@@ -23,7 +23,7 @@ from .hardware import PRECISIONS, resolve_precision
 from .inference import InferenceNetwork, optimize_for_inference
 from .methods import (DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, HYBRID_RULE, HYBRID_SIZE, METHODS, NETWORK_METHODS,
                       DepthMethod, Hybrid, make_method)
-from .views import network_cost_images, prepare_views
+from .views import prepare_views
 
 # the names importers take from here (the methods' constants live in `methods`)
 __all__ = ["DEFAULT_METHOD", "HYBRID_CLEAN", "HYBRID_NOISY", "HYBRID_RULE", "HYBRID_SIZE",
@@ -141,11 +141,8 @@ class Predictor:
                           "unobservable and the result is a guess", NoBaselineWarning, stacklevel=3)
         w, h = self.net_width, self.net_height
         imgs, homs = self.views([ref_rgb, *meas_rgbs], Ks, poses, w, h, self.settings.sampling)
-        # the network's images as its settings say (the reference as it is goes beside the volume),
-        # a classical method's as it matches them
-        cost_imgs = network_cost_images(self.settings, imgs) if self.depth_method.uses_network else \
-            self.depth_method.matched_images(imgs)
-        ref = imgs[0] if self.depth_method.uses_network else cost_imgs[0]
+        cost_imgs = self.depth_method.matched_images(imgs, self.settings)
+        ref = imgs[0] if self.depth_method.uses_network else cost_imgs[0]  # the network reads the image as it is
         if self.device.type == "cuda":
             to_t = lambda a: torch.from_numpy(a).to(self.device).permute(2, 0, 1)  # noqa: E731
             cost = cost_volume_torch(to_t(cost_imgs[0])[None], torch.stack([to_t(m) for m in cost_imgs[1:]])[None],

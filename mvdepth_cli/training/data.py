@@ -94,10 +94,11 @@ def make_training_tensors(s: PosedSample, cfg: SampleConfig, rng: np.random.Gene
         ref_rgb = photometric(ref_rgb, rng)
         meas_rgbs = [photometric(m, rng) for m in meas_rgbs]
     # the same preparation as inference (`Predictor.cost_volume`): normalisation and sampling of the settings
-    imgs, homs = prepare_views(cfg.settings(), [ref_rgb, *meas_rgbs], [s.K_ref, *s.K_meas],
+    settings = cfg.settings()
+    imgs, homs = prepare_views(settings, [ref_rgb, *meas_rgbs], [s.K_ref, *s.K_meas],
                                [world_T_ref, *world_T_meas])
     ref_n = imgs[0]
-    cost_imgs = network_cost_images(cfg.settings(), imgs)
+    cost_imgs = network_cost_images(settings, imgs)
     cost_dhw = torch.from_numpy(cost_volume_fast(cost_imgs[0], cost_imgs[1:], homs))
     valid = np.isfinite(depth_m) & (depth_m > 0)
     # The planes span [min_depth, max_depth]: ground truth outside is clamped to the range (paper supp. 2).

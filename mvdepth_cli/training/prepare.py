@@ -88,15 +88,17 @@ def initial_model(cfg: TrainConfig) -> tuple[MVDepthNet, ModelSettings]:
     if (init_settings.n_planes, init_settings.width) != (cfg.planes, cfg.width):
         raise MvdepthError(f"{cfg.init}: checkpoint has planes={init_settings.n_planes}, width={init_settings.width}; "
                            f"the run asks for planes={cfg.planes}, width={cfg.width}")
+    init_costs = None  # the training volumes' plane costs under the checkpoint's settings, where needed
     if init_settings.cost_rank != cfg.cost_rank:
         if init_settings.cost_rank is not None or cfg.cost_rank is None:
             raise MvdepthError(f"{cfg.init}: checkpoint has cost_rank={init_settings.cost_rank}; the run asks for "
                                f"{cfg.cost_rank} (a factored network is not unfactored)")
-        init_model = factor_cost_input(init_model, cost_samples(cfg, init_settings), cfg.cost_rank)
+        init_costs = cost_samples(cfg, init_settings)
+        init_model = factor_cost_input(init_model, init_costs, cfg.cost_rank)
     cost_images = cfg.cost_images or init_settings.cost_images
     if cost_images != init_settings.cost_images:
         # a new cost input: scaled so that the entry convolution sees costs of the size it was trained on
-        before = cost_samples(cfg, init_settings).mean()
+        before = (init_costs if init_costs is not None else cost_samples(cfg, init_settings)).mean()
         after = cost_samples(cfg, ModelSettings(**{**asdict(init_settings), "cost_images": cost_images})).mean()
         init_model = scale_cost_input(init_model, float(before / after))
     model.load_state_dict(init_model.state_dict())
