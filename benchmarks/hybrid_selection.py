@@ -10,7 +10,8 @@ and 5 mm of translation per axis, one sigma; the images rendered from the true p
 add clean+pose3 and light+pose3, three times those errors, and ordinary-1, clean-1, light-1, one
 measurement frame instead of two: what is occluded in it has no view, and clean-wide, ordinary-wide,
 clean-1-wide, baselines three times as long: several pixels of image motion between neighbouring
-planes, as in stereo benchmarks), then the
+planes, as in stereo benchmarks; ordinary-vwide, clean-1-vwide, six times: 2-10 px a plane, as in the
+Middlebury pairs), then the
 refinement (`refine.hybrid_refine`) with every candidate (window, P1, P2, band), and per
 image the rules "candidate A where the residual of the network's cost volume
 (`classical.hybrid_statistics`) is below t1, [else B where it is below t2,] else C", each tier
@@ -106,8 +107,10 @@ THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
 ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (occlusions one side has no view of)
 WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (`SceneGenerator(baseline_scale=...)`)
+VERY_WIDE_BASELINE = "-vwide"  # and for baselines x VERY_WIDE_SCALE: 2-10 px between planes at 320x256, as in
+VERY_WIDE_SCALE = 6.0  # the Middlebury pairs (median 4.6 px a plane)
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
-              "clean-1-wide")  # --kinds may add them
+              "clean-1-wide", "ordinary-vwide", "clean-1-vwide")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
 # degrees of rotation, metres of translation per axis (one sigma): a good SLAM / VIO system's
 # errors ("+pose") and three times those ("+pose3": a weaker one, or a headset's tracking)
@@ -134,11 +137,12 @@ WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (
 
 def kind_generator(kind: str) -> SceneGenerator:
     """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames and baselines."""
-    wide = kind.endswith(WIDE_BASELINE)
-    n_meas = 1 if kind.removesuffix(WIDE_BASELINE).endswith(ONE_FRAME) else 2
+    scale = next((f for suffix, f in ((WIDE_BASELINE, WIDE_BASELINE_SCALE), (VERY_WIDE_BASELINE, VERY_WIDE_SCALE))
+                  if kind.endswith(suffix)), 1.0)
+    n_meas = 1 if kind.removesuffix(WIDE_BASELINE).removesuffix(VERY_WIDE_BASELINE).endswith(ONE_FRAME) else 2
     return SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
                           sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
-                          baseline_scale=WIDE_BASELINE_SCALE if wide else 1.0)
+                          baseline_scale=scale)
 
 
 def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np.ndarray]]:

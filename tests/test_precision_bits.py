@@ -173,6 +173,16 @@ def test_wide_share_of_a_synthetic_source_gives_three_times_the_baselines_of_the
         ratios.append(base[1] / base[0])
     # the same draws, each baseline x 3, unless the wider camera left the scene and another was drawn
     assert np.median(ratios) == pytest.approx(WIDE_BASELINE_SCALE, rel=1e-6)
+    # another factor (`train --synthetic-wide-scale`): the same samples, their baselines x that
+    six = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), wide_share=0.3, wide_scale=6.0)
+    ratios6 = []
+    for i in [k for k, f in enumerate(flags) if f][:6]:
+        a, b = plain(i), six(i)
+        ratios6.append(np.linalg.norm(b.world_T_meas[0][:3, 3] - b.world_T_ref[:3, 3])
+                       / np.linalg.norm(a.world_T_meas[0][:3, 3] - a.world_T_ref[:3, 3]))
+    assert np.median(ratios6) == pytest.approx(6.0, rel=1e-6)
+    with pytest.raises(ValueError, match="wide_scale"):
+        SyntheticSource(48, 64, wide_share=0.3, wide_scale=0.0)
     with pytest.raises(ValueError, match="wide_share"):
         SyntheticSource(48, 64, wide_share=-0.1)
     with pytest.raises(ValueError, match="baseline_scale"):

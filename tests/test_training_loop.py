@@ -180,13 +180,15 @@ def test_init_from_an_unfactored_checkpoint_factors_it_and_trains(tmp_path):
     small = tmp_path / "small"
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(small), "--iterations", "2", "--val-every", "2",
                                  "--checkpoint-every", "2", "--init", str(base / "last.safetensors"),
-                                 "--cost-rank", "8", "--synthetic-clean", "0.5", "--synthetic-wide", "0.25"],
+                                 "--cost-rank", "8", "--synthetic-clean", "0.5", "--synthetic-wide", "0.25",
+                                 "--synthetic-wide-scale", "6"],
                             catch_exceptions=False)
     assert r.exit_code == 0, r.output
     model, settings = load_model(small / "last.safetensors")
     assert settings.cost_rank == 8 and model.cost_reduce.weight.shape == (8, 64, 1, 1)
     config = json.loads((small / "config.json").read_text())
     assert config["cost_rank"] == 8 and config["synthetic_clean"] == 0.5 and config["synthetic_wide"] == 0.25
+    assert config["synthetic_wide_scale"] == 6.0
     # a new cost input from the same weights: saved with them, the run's volumes made of it
     contrast = tmp_path / "contrast"
     r = CliRunner().invoke(cli, ["train", *SMALL, "--out", str(contrast), "--iterations", "1", "--val-every", "1",

@@ -97,7 +97,7 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
 # --checkpoint-every, --val-every and --quiet may change)
 FIXED_ON_RESUME = ("data", "synthetic", "batch_size", "lr", "planes", "width", "size", "val_fraction", "val_max",
                    "seed", "plateau_after", "patience", "synthetic_meas", "repeats", "synthetic_clean",
-                   "synthetic_wide", "cost_rank", "cost_images")
+                   "synthetic_wide", "synthetic_wide_scale", "cost_rank", "cost_images")
 AUGMENT_FLAGS = {"no_photometric": "photometric", "no_depth_range": "depth_range", "no_flip": "flips",
                  "no_zoom": "zoom"}
 
@@ -195,8 +195,10 @@ def _range(value: str) -> tuple[int, int]:
               help="Share of generated samples rendered without noise, blur, vignetting or exposure change "
                    "(and left out of photometric augmentation): teaches precision where photometry is good.")
 @click.option("--synthetic-wide", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
-              help="Share of generated samples with three times the baselines (several pixels of image motion "
+              help="Share of generated samples with --synthetic-wide-scale times the baselines (several pixels of image motion "
                    "between neighbouring planes, as stereo rigs and long lenses give).")
+@click.option("--synthetic-wide-scale", type=click.FloatRange(min=1.0), default=3.0, show_default=True,
+              help="The baseline factor of the --synthetic-wide samples.")
 @click.option("--cost-rank", type=click.IntRange(min=1), default=None,
               help="Mix the cost volume's planes into this many channels (a 1x1 convolution) before the 7x7 entry "
                    "convolution: ~40 %% fewer FLOPs at 16. With --init of an unfactored checkpoint, starts from its "
@@ -218,8 +220,8 @@ def _range(value: str) -> tuple[int, int]:
 def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, overwrite, set_lr,
             val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
-            synthetic_clean, synthetic_wide, cost_rank, cost_images, pose_noise, no_photometric, no_depth_range,
-            no_flip, no_zoom, quiet) -> None:
+            synthetic_clean, synthetic_wide, synthetic_wide_scale, cost_rank, cost_images, pose_noise, no_photometric,
+            no_depth_range, no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
 
     Example: mvdepth train --synthetic 200000 --out runs/small --width 0.25 --size 160x128 --precision bf16
@@ -233,8 +235,8 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
         explicit = {name for name in names if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
         chosen = resume_options(out, given, explicit)
         data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
-            synthetic_meas, repeats, synthetic_clean, synthetic_wide, cost_rank, cost_images, no_photometric, \
-            no_depth_range, no_flip, no_zoom, pose_noise = \
+            synthetic_meas, repeats, synthetic_clean, synthetic_wide, synthetic_wide_scale, cost_rank, cost_images, \
+            no_photometric, no_depth_range, no_flip, no_zoom, pose_noise = \
             (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
@@ -245,7 +247,8 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
                       val_fraction=val_fraction, val_max=val_max, precision=precision, device=device, workers=workers,
                       seed=seed, checkpoint_every=checkpoint_every, val_every=val_every, plateau_after=plateau_after,
                       patience=patience, synthetic_meas=synthetic_meas, repeats=repeats,
-                      synthetic_clean=synthetic_clean, synthetic_wide=synthetic_wide, cost_rank=cost_rank,
+                      synthetic_clean=synthetic_clean, synthetic_wide=synthetic_wide,
+                      synthetic_wide_scale=synthetic_wide_scale, cost_rank=cost_rank,
                       cost_images=cost_images,
                       augment=AugmentConfig(photometric=not no_photometric, depth_range=not no_depth_range,
                                             flips=not no_flip, zoom=not no_zoom, pose_noise=pose_noise),

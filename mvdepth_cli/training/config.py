@@ -34,7 +34,8 @@ class TrainConfig:
     synthetic_meas: tuple[int, int] = (1, 3)
     repeats: int = 1
     synthetic_clean: float = 0.0  # share of generated samples rendered without sensor effects
-    synthetic_wide: float = 0.0  # share of generated samples with WIDE_BASELINE_SCALE x the baselines
+    synthetic_wide: float = 0.0  # share of generated samples with synthetic_wide_scale x the baselines
+    synthetic_wide_scale: float = 3.0  # their baseline factor (synthetic.WIDE_BASELINE_SCALE by default)
     cost_rank: int | None = None  # MVDepthNet(cost_rank=): planes mixed into r channels before conv1
     cost_images: str | None = None  # ModelSettings.cost_images; None: the --init checkpoint's, else "raw"
     augment: AugmentConfig = field(default_factory=AugmentConfig)

@@ -16,17 +16,20 @@ class SyntheticSource:
     `clean_share`: the share of indices (a seeded draw per index) rendered clean (no sensor noise,
     blur, vignetting or exposure change; `SceneGenerator(clean=True)`) and left out of photometric
     augmentation: the samples that teach the network to use a precise cost volume. `wide_share`:
-    the share of indices (another seeded draw) whose measurement frames have WIDE_BASELINE_SCALE x
-    the baselines (several pixels of image motion between neighbouring planes: stereo rigs, long
-    lenses). The generators are built lazily so the object pickles cheaply into data-loader workers.
+    the share of indices (another seeded draw) whose measurement frames have `wide_scale` x the
+    baselines (WIDE_BASELINE_SCALE by default: several pixels of image motion between neighbouring
+    planes, as stereo rigs and long lenses give). The generators are built lazily so the object pickles cheaply into data-loader workers.
     """
 
     def __init__(self, height: int, width: int, seed_offset: int = 0, n_meas: tuple[int, int] = (1, 3),
                  aspect_stretch: tuple[float, float] = (0.95, 1.25), clean_share: float = 0.0,
-                 wide_share: float = 0.0) -> None:
+                 wide_share: float = 0.0, wide_scale: float = WIDE_BASELINE_SCALE) -> None:
         for name, share in (("clean_share", clean_share), ("wide_share", wide_share)):
             if not 0.0 <= share <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {share}")
+        if not (np.isfinite(wide_scale) and wide_scale > 0):
+            raise ValueError(f"wide_scale must be finite and > 0, got {wide_scale}")
+        self.wide_scale = float(wide_scale)
         self.height, self.width, self.seed_offset, self.n_meas = height, width, seed_offset, n_meas
         self.aspect_stretch, self.clean_share, self.wide_share = aspect_stretch, clean_share, wide_share
         self._gens: dict[tuple[bool, bool], object] = {}
@@ -50,7 +53,7 @@ class SyntheticSource:
             from ..synthetic import SceneGenerator
 
             self._gens[clean, wide] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas,
-                                                     clean=clean, baseline_scale=WIDE_BASELINE_SCALE if wide else 1.0)
+                                                     clean=clean, baseline_scale=self.wide_scale if wide else 1.0)
         s = self._gens[clean, wide].sample(self.seed_offset + index)
         sample = PosedSample(s.ref_rgb, list(s.meas_rgbs), s.K, [s.K] * len(s.meas_rgbs), s.world_T_ref,
                              list(s.world_T_meas), s.depth_m, clean)
