@@ -109,6 +109,7 @@ ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (oc
 WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (`SceneGenerator(baseline_scale=...)`)
 VERY_WIDE_BASELINE = "-vwide"  # and for baselines x VERY_WIDE_SCALE: 2-10 px between planes at 320x256, as in
 VERY_WIDE_SCALE = 6.0  # the Middlebury pairs (median 4.6 px a plane)
+BASELINE_SUFFIXES = {WIDE_BASELINE: WIDE_BASELINE_SCALE, VERY_WIDE_BASELINE: VERY_WIDE_SCALE}  # suffix -> factor
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
               "clean-1-wide", "ordinary-vwide", "clean-1-vwide")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
@@ -137,12 +138,11 @@ WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (
 
 def kind_generator(kind: str) -> SceneGenerator:
     """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames and baselines."""
-    scale = next((f for suffix, f in ((WIDE_BASELINE, WIDE_BASELINE_SCALE), (VERY_WIDE_BASELINE, VERY_WIDE_SCALE))
-                  if kind.endswith(suffix)), 1.0)
-    n_meas = 1 if kind.removesuffix(WIDE_BASELINE).removesuffix(VERY_WIDE_BASELINE).endswith(ONE_FRAME) else 2
+    suffix = next((s for s in BASELINE_SUFFIXES if kind.endswith(s)), "")
+    n_meas = 1 if kind.removesuffix(suffix).endswith(ONE_FRAME) else 2
     return SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
                           sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
-                          baseline_scale=scale)
+                          baseline_scale=BASELINE_SUFFIXES.get(suffix, 1.0))
 
 
 def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np.ndarray]]:

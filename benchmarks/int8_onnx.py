@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import platform
 import sys
 import tempfile
 import time
@@ -27,6 +26,7 @@ import cv2
 import numpy as np
 import torch
 
+from accuracy import cpu_name  # the scripts' folder is on sys.path
 from mvdepth_cli import Predictor
 from mvdepth_cli.export import export_onnx, onnx_feed
 from mvdepth_cli.metrics import depth_metrics
@@ -82,34 +82,32 @@ def main() -> int:
         print(f"quantized on {args.calibration} generated scenes in {time.perf_counter() - t0:.0f} s")
         sessions = {name: ort.InferenceSession(str(p), options, providers=["CPUExecutionProvider"])
                     for name, p in (("onnxruntime-fp32", fp32_path), ("onnxruntime-int8", int8_path))}
-        _, (ref_norm, cost) = volume(BENCHMARK_SEED + 3)
-        runs = {"torch-fp32": lambda: preds["fp32"].infer(ref_norm, cost),
-                "torch-bf16": lambda: preds["bf16"].infer(ref_norm, cost)}
+        # each network: (normalised reference, cost volume) -> inverse depth at the network's size
+        runs = {f"torch-{p}": pred.infer for p, pred in preds.items()}
         for name, sess in sessions.items():
-            runs[name] = lambda sess=sess: sess.run(None, onnx_feed(ref_norm, cost))[0][0, 0]
+            runs[name] = lambda ref_norm, cost, sess=sess: sess.run(None, onnx_feed(ref_norm, cost))[0][0, 0]
+        _, timed = volume(BENCHMARK_SEED + 3)
         for run in runs.values():
             for _ in range(3):
-                run()
+                run(*timed)
         ms: dict[str, list[float]] = {name: [] for name in runs}
         for _ in range(args.rounds):
             for name, run in runs.items():
                 times = []
                 for _ in range(args.reps):
                     t0 = time.perf_counter()
-                    run()
+                    run(*timed)
                     times.append(time.perf_counter() - t0)
                 ms[name].append(1000 * float(np.median(times)))
         accuracy: dict[str, list[list[float]]] = {name: [] for name in runs}
         for k in range(args.scenes):
-            s, (ref_norm, cost) = volume(BENCHMARK_SEED + k)
-            outs = {"torch-fp32": preds["fp32"].infer(ref_norm, cost), "torch-bf16": preds["bf16"].infer(ref_norm, cost)}
-            outs.update({name: sess.run(None, onnx_feed(ref_norm, cost))[0][0, 0] for name, sess in sessions.items()})
-            for name, inv in outs.items():
-                inv = cv2.resize(np.asarray(inv, np.float32), (320, 256), interpolation=cv2.INTER_LINEAR)
+            s, inputs = volume(BENCHMARK_SEED + k)
+            for name, run in runs.items():
+                inv = cv2.resize(np.asarray(run(*inputs), np.float32), (320, 256), interpolation=cv2.INTER_LINEAR)
                 m = depth_metrics(1.0 / np.maximum(inv, 1e-6), s.depth_m)
                 accuracy[name].append([m["l1_rel"], m["l1_inv"], m["cp"]])
     ref = np.median(ms["torch-fp32"])
-    result = {"machine": f"{platform.processor() or platform.machine()}, {args.threads} threads, torch "
+    result = {"machine": f"{cpu_name()}, {args.threads} threads, torch "
                          f"{torch.__version__}, onnxruntime {ort.__version__}",
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rounds": args.rounds, "reps": args.reps,
               "scenes": args.scenes, "rows": {}}

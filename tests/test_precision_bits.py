@@ -2,6 +2,8 @@
 training), the Middlebury pair reader with its PFM ground truth, and the protocol's per-view scoring."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -165,22 +167,26 @@ def test_wide_share_of_a_synthetic_source_gives_three_times_the_baselines_of_the
     assert 0.2 < np.mean(flags) < 0.4 and flags == [src.is_wide(i) for i in range(400)]
     assert flags != [src.is_clean(i) for i in range(400)]  # its own draw, not the clean one's
     plain = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1))
-    ratios = []
-    for i in [k for k, f in enumerate(flags) if f][:6]:
-        a, b = plain(i), src(i)
-        np.testing.assert_allclose(a.world_T_ref, b.world_T_ref)  # the same scene and reference camera
-        base = [np.linalg.norm(s.world_T_meas[0][:3, 3] - s.world_T_ref[:3, 3]) for s in (a, b)]
-        ratios.append(base[1] / base[0])
+
+    def baseline_ratios(wide: SyntheticSource) -> list[float]:  # over the first 6 wide samples
+        ratios = []
+        for i in [k for k, f in enumerate(flags) if f][:6]:
+            a, b = plain(i), wide(i)
+            np.testing.assert_allclose(a.world_T_ref, b.world_T_ref)  # the same scene and reference camera
+            base = [np.linalg.norm(s.world_T_meas[0][:3, 3] - s.world_T_ref[:3, 3]) for s in (a, b)]
+            ratios.append(base[1] / base[0])
+        return ratios
+
     # the same draws, each baseline x 3, unless the wider camera left the scene and another was drawn
-    assert np.median(ratios) == pytest.approx(WIDE_BASELINE_SCALE, rel=1e-6)
-    # another factor (`train --synthetic-wide-scale`): the same samples, their baselines x that
+    assert np.median(baseline_ratios(src)) == pytest.approx(WIDE_BASELINE_SCALE, rel=1e-6)
+    # another factor (`train --synthetic-wide-scale`, whose default is WIDE_BASELINE_SCALE): x that
     six = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), wide_share=0.3, wide_scale=6.0)
-    ratios6 = []
-    for i in [k for k, f in enumerate(flags) if f][:6]:
-        a, b = plain(i), six(i)
-        ratios6.append(np.linalg.norm(b.world_T_meas[0][:3, 3] - b.world_T_ref[:3, 3])
-                       / np.linalg.norm(a.world_T_meas[0][:3, 3] - a.world_T_ref[:3, 3]))
-    assert np.median(ratios6) == pytest.approx(6.0, rel=1e-6)
+    assert np.median(baseline_ratios(six)) == pytest.approx(6.0, rel=1e-6)
+    from mvdepth_cli.commands.train import command as train_command
+    from mvdepth_cli.training.config import TrainConfig
+
+    default = next(p.default for p in train_command.params if p.name == "synthetic_wide_scale")
+    assert default == TrainConfig(out=Path("x")).synthetic_wide_scale == WIDE_BASELINE_SCALE
     with pytest.raises(ValueError, match="wide_scale"):
         SyntheticSource(48, 64, wide_share=0.3, wide_scale=0.0)
     with pytest.raises(ValueError, match="wide_share"):

@@ -195,8 +195,9 @@ def _range(value: str) -> tuple[int, int]:
               help="Share of generated samples rendered without noise, blur, vignetting or exposure change "
                    "(and left out of photometric augmentation): teaches precision where photometry is good.")
 @click.option("--synthetic-wide", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
-              help="Share of generated samples with --synthetic-wide-scale times the baselines (several pixels of image motion "
-                   "between neighbouring planes, as stereo rigs and long lenses give).")
+              help="Share of generated samples with --synthetic-wide-scale times the baselines (several pixels "
+                   "of image motion between neighbouring planes, as stereo rigs and long lenses give).")
+# default: synthetic.WIDE_BASELINE_SCALE, not imported here (it would load the generator at every start)
 @click.option("--synthetic-wide-scale", type=click.FloatRange(min=1.0), default=3.0, show_default=True,
               help="The baseline factor of the --synthetic-wide samples.")
 @click.option("--cost-rank", type=click.IntRange(min=1), default=None,

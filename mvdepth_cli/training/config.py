@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..synthetic.cameras import WIDE_BASELINE_SCALE
 from .augment import AugmentConfig
 
 
@@ -35,7 +36,7 @@ class TrainConfig:
     repeats: int = 1
     synthetic_clean: float = 0.0  # share of generated samples rendered without sensor effects
     synthetic_wide: float = 0.0  # share of generated samples with synthetic_wide_scale x the baselines
-    synthetic_wide_scale: float = 3.0  # their baseline factor (synthetic.WIDE_BASELINE_SCALE by default)
+    synthetic_wide_scale: float = WIDE_BASELINE_SCALE  # their baseline factor
     cost_rank: int | None = None  # MVDepthNet(cost_rank=): planes mixed into r channels before conv1
     cost_images: str | None = None  # ModelSettings.cost_images; None: the --init checkpoint's, else "raw"
     augment: AugmentConfig = field(default_factory=AugmentConfig)

@@ -18,7 +18,8 @@ class SyntheticSource:
     augmentation: the samples that teach the network to use a precise cost volume. `wide_share`:
     the share of indices (another seeded draw) whose measurement frames have `wide_scale` x the
     baselines (WIDE_BASELINE_SCALE by default: several pixels of image motion between neighbouring
-    planes, as stereo rigs and long lenses give). The generators are built lazily so the object pickles cheaply into data-loader workers.
+    planes, as stereo rigs and long lenses give). The generators are built lazily so the object
+    pickles cheaply into data-loader workers.
     """
 
     def __init__(self, height: int, width: int, seed_offset: int = 0, n_meas: tuple[int, int] = (1, 3),
