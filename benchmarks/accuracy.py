@@ -7,9 +7,9 @@ seeds no training run or model choice sees (40,000,000 on; 320x256, two measurem
 ordinary one (sensor noise, blur, vignetting, exposure changes as in training) and a clean one
 (the same scenes and cameras rendered without any of them: where SGM is at its best).
 
-Rows: every method over the same cost volume (the default model alone, the hybrid, planesweep,
-SGM; the network in fp32, `--methods network-bf16,hybrid-bf16` for bf16; `sgm-contrast`: SGM over
-the volume of contrast-normalised images, the hybrid's cost), the authors' checkpoint
+Rows: every method over the same cost volume (`--method network` with its own shipped weights,
+"prior": the network alone with the hybrid's weights, the hybrid, planesweep, SGM; the network in
+fp32, `--methods network-bf16,hybrid-bf16` for bf16; `sgm-contrast`: SGM over the volume of contrast-normalised images, the hybrid's cost), the authors' checkpoint
 if --authors is given, and the per-frame median-depth oracle for orientation. Columns: the paper's
 metrics, the usual ones, and C.P. away from depth edges (more than 3 px from a ground-truth
 inverse-depth step of over 5 %).
@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS
 from mvdepth_cli.datasets import open_sequence
 from mvdepth_cli.datasets.middlebury import read_pairs
 from mvdepth_cli.geometry import make_K
@@ -109,9 +110,10 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
     ap.add_argument("--weights", type=Path, default=None, help="network weights (default: the shipped model)")
     ap.add_argument("--authors", type=Path, default=None, help="the authors' opensource_model.pth.tar, if you have it")
-    ap.add_argument("--methods", default="network,hybrid,planesweep,sgm,sgm-contrast,gt-median",
-                    help="comma-separated; add network-bf16 / hybrid-bf16 (slow where bf16 is emulated), "
-                         "sgm-contrast (SGM over contrast-normalised images)")
+    ap.add_argument("--methods", default="network,prior,hybrid,planesweep,sgm,sgm-contrast,gt-median",
+                    help="comma-separated; network: --method network (its own shipped weights), prior: the "
+                         "network alone with the hybrid's weights; add network-bf16 / hybrid-bf16 (slow where "
+                         "bf16 is emulated), sgm-contrast (SGM over contrast-normalised images)")
     ap.add_argument("--scenes", type=int, default=200, help="generated scenes per generated benchmark (0: none)")
     ap.add_argument("--only", default="", help="comma-separated data set names (prefixes) to run")
     ap.add_argument("--threads", type=int, default=2)
@@ -131,9 +133,12 @@ def main() -> int:
         if method not in predictors:
             base, _, variant = method.partition("-")
             weights = args.authors if method == "authors" else args.weights
+            if base == "prior":  # the network alone with the hybrid's weights: what the hybrid refines
+                weights = weights or DEFAULT_WEIGHTS
             cost = {"sgm_cost": "contrast"} if method == "sgm-contrast" else {}
-            predictors[method] = Predictor(weights=weights if base in ("network", "hybrid", "authors") else None,
-                                           method="network" if base == "authors" else base,
+            runs_network = base in ("network", "prior", "hybrid", "authors")
+            predictors[method] = Predictor(weights=weights if runs_network else None,
+                                           method="network" if base in ("authors", "prior") else base,
                                            precision="fp32" if cost or not variant else variant, **cost)
         return predictors[method]
 

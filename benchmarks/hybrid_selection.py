@@ -41,6 +41,7 @@ import torch
 from tqdm import tqdm
 
 from mvdepth_cli import classical, occlusion, refine
+from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS
 from mvdepth_cli.methods import CONTRAST_SPREAD, HYBRID_RULE, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.training import augment
@@ -314,7 +315,8 @@ def main() -> None:
                if not any(r["kind"] == kind and all(n in r for n in fixed) for r in rows)]
     rows = [r for r in rows if r["kind"] not in missing]
     if missing:
-        net = Predictor(weights=args.weights, method="network", threads=args.threads)
+        # the hybrid's prior: the default's weights, not the network alone's own (`shipped_weights`)
+        net = Predictor(weights=args.weights or DEFAULT_WEIGHTS, method="network", threads=args.threads)
         sgm = Predictor(method="sgm", threads=args.threads)
         sgm_contrast = Predictor(method="sgm", sgm_cost="contrast", threads=args.threads)
         rows += [r for kind in missing for r in scene_rows(kind, args.scenes, net, sgm, candidates, sgm_contrast,

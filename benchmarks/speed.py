@@ -129,7 +129,8 @@ def default_weights(tmp: Path, res: dict) -> tuple[Path | None, Path, Path]:
     """(the default model's weights (None: the shipped ones), the previous default's, the full model's)."""
     torch.manual_seed(0)
     if DEFAULT_WEIGHTS.is_file():
-        default_w, res["default_weights"] = None, "shipped (mvdepth-default.safetensors)"
+        default_w, res["default_weights"] = None, ("shipped (the hybrid: mvdepth-default.safetensors; the network "
+                                                   "alone: mvdepth-network.safetensors)")
     else:
         default_w = save_model(tmp / "default.safetensors", MVDepthNet(N_PLANES, 0.25, 16),
                                ModelSettings(width=0.25, net_width_px=160, net_height_px=128, cost_rank=16))
@@ -166,6 +167,8 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
     # previous rule's tier for clean images (refinement over the network's own costs)
     jobs += [("default", default_w, p, False, "hybrid", t) for p in precisions
              for t in dict.fromkeys((*HYBRID_RULE, SUB_TIER, COARSE_TIER, CONTRAST_W7_TIER, PREVIOUS_CLEAN_TIER))]
+    if DEFAULT_WEIGHTS.is_file():  # the network alone with the hybrid's weights (its prior: raw-image costs)
+        jobs += [("prior", DEFAULT_WEIGHTS, p, False, "network", None) for p in precisions]
     jobs += [("before", before_w, p, False, "network", None) for p in precisions]
     jobs += [("full", full_w, p, False, "network", None) for p in precisions]
     jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []

@@ -31,7 +31,23 @@ SETTINGS_KEY = "mvdepth_settings"
 # what the network's cost volume is made of: absolute differences of the normalised images as they
 # are (the paper), or of their local contrast (`contrast.local_contrast`, as the hybrid matches)
 COST_IMAGES = ("raw", "contrast")
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "mvdepth-default.safetensors"
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "mvdepth-default.safetensors"  # the hybrid's (the default's)
+# the network alone's own weights (`--method network`): better alone, but not the prior the hybrid's
+# rule was chosen with (MODEL_CARD.md, "Stage 9")
+NETWORK_WEIGHTS = Path(__file__).parent / "weights" / "mvdepth-network.safetensors"
+# what each file is called where outputs name the weights they came from
+SHIPPED_NAMES = {DEFAULT_WEIGHTS: "default", NETWORK_WEIGHTS: "default-network"}
+
+
+def shipped_weights(method: str) -> Path:
+    """The shipped weights a method runs when no weights are given: the network alone its own, every
+    other method that runs the network (the hybrid, a user's) the default's."""
+    return NETWORK_WEIGHTS if method == "network" else DEFAULT_WEIGHTS
+
+
+def weights_name(path: Path) -> str:
+    """How outputs name a weights file: "default" / "default-network" for the shipped ones, else its file name."""
+    return SHIPPED_NAMES.get(Path(path), Path(path).name)
 
 
 @dataclass(frozen=True)
@@ -167,8 +183,8 @@ def load_model(path: str | Path | None = None) -> tuple[MVDepthNet, ModelSetting
     """Load a checkpoint (None = the default model shipped in the package) -> (model in eval mode, settings)."""
     path = DEFAULT_WEIGHTS if path is None else Path(path)
     if not path.exists():
-        if path == DEFAULT_WEIGHTS:
-            raise MvdepthError(f"{path}: the default model is not installed; pass --weights FILE")
+        if path in SHIPPED_NAMES:
+            raise MvdepthError(f"{path}: the shipped model '{SHIPPED_NAMES[path]}' is not installed; pass --weights FILE")
         raise file_error(path, "weights file not found")
     if path.stat().st_size == 0:
         raise file_error(path, "weights file is empty")

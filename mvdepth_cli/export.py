@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from .atomic import atomic_path
-from .checkpoint import ModelSettings, load_model
+from .checkpoint import ModelSettings, load_model, shipped_weights
 from .errors import MvdepthError
 from .model import fold_batchnorm
 
@@ -55,10 +55,11 @@ def onnx_feed(ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray) -> dict[str, np.nd
 
 
 def export_onnx(path: str | Path, weights: str | Path | None = None, opset: int = OPSET) -> ExportInfo:
-    """Export the network of `weights` (None: the shipped model) to ONNX at `path`, atomically."""
+    """Export the network of `weights` (None: the shipped weights of `--method network`, as
+    `Predictor(method="network")` runs them) to ONNX at `path`, atomically."""
     if importlib.util.find_spec("onnx") is None:  # torch's exporter needs it
         raise MvdepthError("ONNX export needs the onnx package: pip install -e \".[onnx]\"")
-    model, settings = load_model(weights)
+    model, settings = load_model(shipped_weights("network") if weights is None else weights)
     net = FinestScale(fold_batchnorm(model.eval()).float().eval())
     w, h = settings.net_width_px, settings.net_height_px
     inputs = (torch.zeros(1, 3, h, w), torch.zeros(1, settings.n_planes, h, w))

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from .checkpoint import ModelSettings, load_model
+from .checkpoint import ModelSettings, load_model, shipped_weights
 from .confidence import confidence_map
 from .cost_volume import cost_volume_fast, cost_volume_torch
 from .errors import MvdepthError, NoBaselineWarning
@@ -62,8 +62,10 @@ class Predictor:
     """Inverse depth of a reference image from measurement images with known poses and intrinsics.
 
     weights: a checkpoint path (the project's safetensors or the authors' .pth.tar), None = the
-    default model shipped with the package. method: a name, "hybrid" (the default: the network's
-    estimate refined by semi-global matching at `hybrid_size`, `methods.Hybrid`), "network"
+    weights shipped with the package for the method (`checkpoint.shipped_weights`: the network alone
+    has its own, the hybrid the default's); `weights_path` holds the file run. method: a name,
+    "hybrid" (the default: the network's estimate refined by semi-global matching at
+    `hybrid_size`, `methods.Hybrid`), "network"
     (MVDepthNet alone), "planesweep" (winner-take-all after box aggregation) or "sgm" (semi-global
     matching over the planes), or a `methods.DepthMethod` object; the classical methods need no
     weights. method_options, with a name: the method's settings, hybrid_window / hybrid_p2 (None:
@@ -99,8 +101,11 @@ class Predictor:
             torch.set_num_threads(int(threads))
         self.threads = threads
         model = None
+        # the weights file the network runs (None for the classical methods)
+        self.weights_path: Path | None = None
         if self.depth_method.uses_network:
-            model, self.settings = load_model(weights)
+            self.weights_path = shipped_weights(self.method) if weights is None else Path(weights)
+            model, self.settings = load_model(self.weights_path)
             self.dtype = _DTYPES[self.precision]
         else:
             self.settings, self.dtype = ModelSettings(source=self.method), torch.float32

@@ -100,11 +100,10 @@ def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig
     seq, raw_poses = _open(folder, config, say)
     plan = plan_sequence(seq.poses, [position(seq, i) for i in range(len(seq))], config)
     _check_inputs(seq, raw_poses, plan, config)
-    own_predictor = predictor is None
     predictor = predictor or Predictor(weights=config.weights, device=config.device, precision=config.precision,
                                        method=config.method, **cost_options(config.method, config.cost),
                                        **occlusion_options(config.method, config.occlusions))
-    model = model_info(predictor, config.weights, own_predictor)
+    model = model_info(predictor)
     out = ensure_out_dir(Path(out_dir))
     with folder_lock(out):  # one run at a time writes into a folder (an OS lock: released on death)
         if n_stale := remove_stale_temps(out):

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .checkpoint import DEFAULT_WEIGHTS
+from .checkpoint import weights_name
 from .datasets import Sequence
 from .metrics import FRAME_KEYS
 from .predictor import NETWORK_METHODS, Predictor
@@ -55,15 +55,16 @@ def _sha256_16(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def model_info(predictor: Predictor, weights: str | Path | None, own_predictor: bool) -> dict:
-    """What produced the depth maps, without paths: method, mvdepth's version, weights file name and
-    hash, settings. (Also the resume record's: frames made by another version are made again.)"""
+def model_info(predictor: Predictor) -> dict:
+    """What produced the depth maps, without paths: method, mvdepth's version, weights file name
+    ("default" / "default-network" for the shipped ones) and hash, settings. (Also the resume
+    record's: frames made by another version are made again.)"""
     s = predictor.settings
     info: dict = {"method": predictor.method, "mvdepth_version": __version__}
     if predictor.method in NETWORK_METHODS:
-        path = Path(weights) if weights is not None else (DEFAULT_WEIGHTS if own_predictor else None)
+        path = getattr(predictor, "weights_path", None)
         digest = _sha256_16(path) if path is not None and path.is_file() else None
-        info.update(weights=None if path is None else ("default" if path == DEFAULT_WEIGHTS else path.name),
+        info.update(weights=None if path is None else weights_name(path),
                     weights_sha256=digest, source=s.source, width=s.width, cost_rank=s.cost_rank,
                     cost_images=s.cost_images,
                     precision=predictor.precision,

@@ -25,7 +25,6 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .checkpoint import DEFAULT_WEIGHTS
 from .errors import MvdepthError
 from .outputs import ensure_out_dir
 from .methods import cost_options, occlusion_options
@@ -119,8 +118,8 @@ def _predictor(config: SequenceConfig, launch: Launch) -> tuple[Predictor, Seque
                           **cost_options(config.method, config.cost),
                           **occlusion_options(config.method, config.occlusions))
     if config.weights is None and predictor.method in NETWORK_METHODS:
-        config = replace(config, weights=DEFAULT_WEIGHTS)
-    return predictor, config, model_info(predictor, config.weights, True)
+        config = replace(config, weights=predictor.weights_path)
+    return predictor, config, model_info(predictor)
 
 
 def _init_group(launch: Launch, device: str) -> bool:

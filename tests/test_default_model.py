@@ -8,7 +8,7 @@ from click.testing import CliRunner
 from conftest import write_scene
 
 from mvdepth_cli import Predictor
-from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, load_model
+from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, NETWORK_WEIGHTS, load_model, shipped_weights
 from mvdepth_cli.cli import cli
 from mvdepth_cli.depth_io import read_exr
 from mvdepth_cli.metrics import depth_metrics
@@ -28,6 +28,18 @@ def test_the_default_model_ships_with_the_package() -> None:
     assert sum(p.numel() for p in model.parameters()) < 33_898_500  # a reduced-width MVDepthNet
 
 
+def test_the_network_alone_runs_its_own_shipped_weights_and_the_hybrid_the_defaults() -> None:
+    assert NETWORK_WEIGHTS.is_file() and NETWORK_WEIGHTS != DEFAULT_WEIGHTS
+    assert DEFAULT_WEIGHTS.stat().st_size + NETWORK_WEIGHTS.stat().st_size <= 25 * 2**20  # all shipped weights
+    assert shipped_weights("network") == NETWORK_WEIGHTS
+    assert shipped_weights("hybrid") == DEFAULT_WEIGHTS  # the prior its rule was chosen with
+    assert Predictor(method="network").weights_path == NETWORK_WEIGHTS
+    assert Predictor().weights_path == DEFAULT_WEIGHTS
+    assert Predictor(method="sgm").weights_path is None
+    _, settings = load_model(NETWORK_WEIGHTS)
+    assert settings.cost_images == "contrast" and settings.n_planes == 64  # MODEL_CARD.md, stage 9
+
+
 @pytest.fixture(scope="module")
 def scenes() -> list:
     gen = SceneGenerator(height=256, width=320, n_meas=(2, 2))
@@ -41,6 +53,13 @@ def _mean_metrics(predictor: Predictor, scenes: list) -> dict[str, float]:
         assert inv.shape == s.depth_m.shape and np.isfinite(inv).all() and (inv > 0).all()
         rows.append(depth_metrics(1.0 / inv, s.depth_m))
     return {k: float(np.mean([r[k] for r in rows])) for k in ("l1_rel", "l1_inv", "cp")}
+
+
+@pytest.mark.slow
+def test_the_network_alones_weights_beat_the_hybrids_prior_alone_on_unseen_scenes(scenes: list) -> None:
+    own = _mean_metrics(Predictor(method="network", threads=1), scenes)
+    prior = _mean_metrics(Predictor(weights=DEFAULT_WEIGHTS, method="network", threads=1), scenes)
+    assert own["l1_inv"] < prior["l1_inv"] and own["cp"] > prior["cp"], (own, prior)
 
 
 @pytest.mark.slow

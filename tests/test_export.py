@@ -8,7 +8,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from mvdepth_cli.checkpoint import load_model
+from mvdepth_cli.checkpoint import NETWORK_WEIGHTS, load_model
 from mvdepth_cli.cli import cli
 from mvdepth_cli.export import onnx_feed
 from mvdepth_cli.predictor import Predictor
@@ -24,7 +24,7 @@ def exported(tmp_path_factory):
     path = tmp_path_factory.mktemp("onnx") / "mvdepth.onnx"
     result = CliRunner().invoke(cli, ["export", "--onnx", str(path)])
     assert result.exit_code == 0, result.output
-    assert "64 planes" in result.output
+    assert "64 planes" in result.output and "local contrast" in result.output  # the network alone's own weights
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
 
@@ -35,7 +35,7 @@ def test_onnxruntime_equals_torch_on_the_librarys_cost_volume(exported):
     feed = onnx_feed(ref_norm, cost)
     assert feed["reference"].shape == (1, 3, 128, 160) and feed["cost_volume"].shape == (1, 64, 128, 160)
     onnx_inv = exported.run(["inverse_depth"], feed)[0]
-    model, _ = load_model(None)
+    model, _ = load_model(NETWORK_WEIGHTS)  # what the export takes by default: --method network's
     with torch.no_grad():
         torch_inv = model.eval()(torch.from_numpy(feed["reference"]), torch.from_numpy(feed["cost_volume"]))[0].numpy()
     assert onnx_inv.shape == (1, 1, 128, 160)
@@ -48,7 +48,7 @@ def test_other_sizes_run_too(exported):
     g = np.random.default_rng(1)
     ref = g.normal(size=(1, 3, 64, 96)).astype(np.float32)
     cost = g.uniform(0, 3, size=(1, 64, 64, 96)).astype(np.float32)
-    model, _ = load_model(None)
+    model, _ = load_model(NETWORK_WEIGHTS)  # what the export takes by default: --method network's
     with torch.no_grad():
         torch_inv = model.eval()(torch.from_numpy(ref), torch.from_numpy(cost))[0].numpy()
     np.testing.assert_allclose(exported.run(None, {"reference": ref, "cost_volume": cost})[0], torch_inv, atol=1e-4)

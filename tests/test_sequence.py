@@ -507,6 +507,24 @@ def test_summary_names_the_default_method_and_the_precision_chosen(reference) ->
     assert model["cost_images"] == load_model(DEFAULT_WEIGHTS)[1].cost_images  # what its cost volume differences
 
 
+def test_summary_names_the_shipped_weights_each_method_ran(hand_folder: Path, tmp_path: Path) -> None:
+    import hashlib
+
+    from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, NETWORK_WEIGHTS
+    from mvdepth_cli.predictor import Predictor
+    from mvdepth_cli.sequence_report import model_info
+
+    result = invoke("sequence", hand_folder, "--out", tmp_path / "net", "--method", "network")
+    assert result.exit_code == 0, result.output
+    model = json.loads((tmp_path / "net" / "summary.json").read_text())["model"]
+    assert model["method"] == "network" and model["weights"] == "default-network"
+    assert model["weights_sha256"] == hashlib.sha256(NETWORK_WEIGHTS.read_bytes()).hexdigest()[:16]
+    assert model["cost_images"] == "contrast"
+    hybrid = model_info(Predictor())
+    assert hybrid["weights"] == "default"
+    assert hybrid["weights_sha256"] == hashlib.sha256(DEFAULT_WEIGHTS.read_bytes()).hexdigest()[:16]
+
+
 def test_a_second_run_into_a_locked_folder_is_refused(hand_folder, tmp_path) -> None:
     from mvdepth_cli.outputs import folder_lock
 

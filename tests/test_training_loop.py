@@ -152,6 +152,14 @@ def test_resume_takes_the_runs_options_and_refuses_conflicting_ones(tmp_path):
     assert r.exit_code == 0, r.output
     saved = json.loads((out / "config.json").read_text())
     assert saved["size"] == [64, 64] and saved["width"] == 0.0625 and saved["synthetic"] == 40
+    assert saved["checkpoint_every"] == 2 and saved["val_every"] == 2  # the run's cadence, not the defaults
+    assert (out / "checkpoints" / "iter-0000002.safetensors").is_file()
+    # given again, they may change
+    r = CliRunner().invoke(cli, ["train", "--out", str(out), "--resume", "--iterations", "4", "--quiet",
+                                 "--workers", "0", "--checkpoint-every", "4"])
+    assert r.exit_code == 0, r.output
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["checkpoint_every"] == 4 and saved["val_every"] == 2
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ import click
 @click.option("--onnx", "onnx_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="The ONNX model to write.")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Checkpoint (default: the model shipped with mvdepth).")
+              help="Checkpoint (default: the weights shipped for --method network, which the exported graph is).")
 def command(onnx_path: Path, weights: Path | None) -> None:
     """Export the network (without the cost volume, which the library builds) to ONNX: inputs
     `reference` (1, 3, H, W) and `cost_volume` (1, D, H, W), output `inverse_depth` (1, 1, H, W), 1/m.

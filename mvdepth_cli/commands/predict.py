@@ -19,7 +19,7 @@ from .pose_options import pose_options
 @click.option("--intrinsics", "intrinsics", required=True, multiple=True,
               help="K file (9 numbers or fx fy cx cy) or TUM preset fr1/fr2/fr3; once for all images or once per image.")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Checkpoint (default: the model shipped with mvdepth).")
+              help="Checkpoint (default: the weights shipped for the method: --method network has its own).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("."), show_default=True)
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
               help="network (MVDepthNet alone), hybrid (the network, refined at 320x256 by SGM near its estimate "

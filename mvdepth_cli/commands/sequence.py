@@ -32,7 +32,7 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="COLMAP, Nerfstudio: metres per unit of the poses (depths then in metres). COLMAP default: scaled "
                    "internally by its 3D points' median depth, depths written in the model's units; Nerfstudio: 1.")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Checkpoint (default: the model shipped with mvdepth).")
+              help="Checkpoint (default: the weights shipped for the method: --method network has its own).")
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
               help="network (MVDepthNet alone), hybrid (the network, refined at 320x256 by SGM near its estimate "
                    "over contrast-normalised images), "

@@ -95,6 +95,9 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
 # what a run is made of: on --resume these come from the run's config.json; given on the command
 # line with another value they are refused (--iterations, --set-lr, --precision, --device, --workers,
 # --checkpoint-every, --val-every and --quiet may change)
+# and these, on --resume, keep the run's values unless given again (a resumed run checkpoints and
+# validates as it did)
+KEPT_ON_RESUME = ("checkpoint_every", "val_every")
 FIXED_ON_RESUME = ("data", "synthetic", "batch_size", "lr", "planes", "width", "size", "val_fraction", "val_max",
                    "seed", "plateau_after", "patience", "synthetic_meas", "repeats", "synthetic_clean",
                    "synthetic_wide", "synthetic_wide_scale", "cost_rank", "cost_images")
@@ -113,7 +116,7 @@ def _comparable(name: str, value):
 def resume_options(out: Path, given: dict, explicit: set[str]) -> dict:
     """The options of the run in `out` (its config.json) for the names of FIXED_ON_RESUME and the
     augmentation flags, `given` where the run has no record; refuses any given on the command line
-    (`explicit`) with another value, naming each."""
+    (`explicit`) with another value, naming each. KEPT_ON_RESUME's: the run's unless `explicit`."""
     config_path = out / "config.json"
     if not config_path.is_file():
         return given
@@ -127,6 +130,9 @@ def resume_options(out: Path, given: dict, explicit: set[str]) -> dict:
                      if key in saved.get("augment", {})})
     if "pose_noise" in saved.get("augment", {}):
         recorded["pose_noise"] = saved["augment"]["pose_noise"]
+    for name in KEPT_ON_RESUME:
+        if name in saved and name in given and name not in explicit:
+            chosen[name] = saved[name]
     for name, value in recorded.items():
         if name == "data":
             value = [Path(v) for v in value]
@@ -231,13 +237,13 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
 
     if resume:
         ctx = click.get_current_context()
-        names = (*FIXED_ON_RESUME, *AUGMENT_FLAGS, "pose_noise")
+        names = (*FIXED_ON_RESUME, *AUGMENT_FLAGS, "pose_noise", *KEPT_ON_RESUME)
         given = {name: ctx.params[name] for name in names}
         explicit = {name for name in names if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
         chosen = resume_options(out, given, explicit)
         data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
             synthetic_meas, repeats, synthetic_clean, synthetic_wide, synthetic_wide_scale, cost_rank, cost_images, \
-            no_photometric, no_depth_range, no_flip, no_zoom, pose_noise = \
+            no_photometric, no_depth_range, no_flip, no_zoom, pose_noise, checkpoint_every, val_every = \
             (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
