@@ -5,19 +5,25 @@ camera-to-world pose in OpenCV axes) and a TUM `trajectory.txt` (`timestamp tx t
 cameras.json:
 
     {"version": 1, "units": "m" | "model", "depth_unit_m": float,
-     "frames": [{"stem": "S", "width": W, "height": H, "K": [[...3], x3], "world_T_cam": [[...4], x4]}, ...]}
+     "frames": [{"stem": "S", "width": W, "height": H, "K": [[...3], x3], "world_T_cam": [[...4], x4],
+                 "image": "../rgb/S.png", "undistorted": true}, ...]}
 
 `units` is the unit of the translations, the same as the depths' in the folder (`S.depth.png`,
 `S.invdepth.exr`, the point clouds): metres, or a COLMAP model's own units when it was read without
 `--scale`; `depth_unit_m` is metres per unit (1 for metres; for "model", the scale mvdepth chose
 internally from the model's 3D points: an estimate). K maps camera coordinates to pixels of the
 frame's image at width x height (pixel centres at integer coordinates, top-left pixel at 0, 0), the
-size of its depth maps. Both files are written through `atomic` (whole or not at all).
+size of its depth maps. Optional per frame: `image`, the source image, as a path relative to the
+folder of the cameras.json (absolute where no relative path exists), and `undistorted`: true where
+that image was undistorted before use (a distorted camera: K is the pinhole K of the undistorted
+image, so the file's own pixels do not follow K without the same remap). Both files are written
+through `atomic` (whole or not at all).
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -40,7 +46,8 @@ class CameraRecord:
     """One frame's camera. K: 3x3 for the image at width x height (px); world_T_cam: 4x4
     camera-to-world, OpenCV axes (x right, y down, z forward), translation in the file's units.
     timestamp: the frame's TUM timestamp (s) or its index in the recording (trajectory.txt's first
-    column; not stored in cameras.json)."""
+    column; not stored in cameras.json). image: the source image relative to the cameras.json's
+    folder (None: not recorded); undistorted: that image was undistorted to K before use."""
 
     stem: str
     width: int
@@ -48,6 +55,8 @@ class CameraRecord:
     K: np.ndarray
     world_T_cam: np.ndarray
     timestamp: float | None = None
+    image: str | None = None
+    undistorted: bool = False
 
 
 def _matrix_rows(M: np.ndarray) -> list[list[float]]:
@@ -63,8 +72,27 @@ def cameras_document(frames: Sequence[CameraRecord], units: str = "m", depth_uni
     for f in frames:
         _check_record(f, "cameras")
     return {"version": VERSION, "units": units, "depth_unit_m": float(depth_unit_m),
-            "frames": [{"stem": f.stem, "width": int(f.width), "height": int(f.height), "K": _matrix_rows(f.K),
-                        "world_T_cam": _matrix_rows(f.world_T_cam)} for f in frames]}
+            "frames": [_frame_entry(f) for f in frames]}
+
+
+def _frame_entry(f: CameraRecord) -> dict:
+    entry = {"stem": f.stem, "width": int(f.width), "height": int(f.height), "K": _matrix_rows(f.K),
+             "world_T_cam": _matrix_rows(f.world_T_cam)}
+    if f.image is not None:
+        entry["image"] = f.image
+    if f.undistorted:
+        entry["undistorted"] = True
+    return entry
+
+
+def image_reference(image_path: str | Path, cameras_dir: str | Path) -> str:
+    """How cameras.json in `cameras_dir` names a source image: relative to that folder (POSIX
+    separators), or absolute where no relative path exists (another drive)."""
+    image, folder = Path(image_path).resolve(), Path(cameras_dir).resolve()
+    try:
+        return Path(os.path.relpath(image, folder)).as_posix()
+    except ValueError:
+        return image.as_posix()
 
 
 def trajectory_text(frames: Iterable[CameraRecord]) -> str:
@@ -123,6 +151,10 @@ def remove_folder_cameras(out_dir: str | Path) -> None:
 def _check_record(f: CameraRecord, where: str) -> None:
     if not isinstance(f.stem, str) or not f.stem:
         raise MvdepthError(f"{where}: a frame's stem must be a non-empty string, got {f.stem!r}")
+    if f.image is not None and (not isinstance(f.image, str) or not f.image):
+        raise MvdepthError(f"{where}: frame {f.stem}: image must be a non-empty path string, got {f.image!r}")
+    if not isinstance(f.undistorted, bool):
+        raise MvdepthError(f"{where}: frame {f.stem}: undistorted must be true or false, got {f.undistorted!r}")
     for name, value in (("width", f.width), ("height", f.height)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
             raise MvdepthError(f"{where}: frame {f.stem}: {name} must be a whole number >= 1, got {value!r}")
@@ -181,7 +213,8 @@ def load_cameras(path: str | Path) -> CamerasFile:
             raise file_error(path, f"frame {n} must have stem, width, height, K and world_T_cam")
         record = CameraRecord(entry["stem"], entry["width"], entry["height"],
                               _matrix(entry["K"], (3, 3), path, f"frame {n}'s K"),
-                              _matrix(entry["world_T_cam"], (4, 4), path, f"frame {n}'s world_T_cam"))
+                              _matrix(entry["world_T_cam"], (4, 4), path, f"frame {n}'s world_T_cam"),
+                              image=entry.get("image"), undistorted=entry.get("undistorted", False))
         try:
             _check_record(record, f"frame {n}")
         except MvdepthError as e:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras_io import CameraRecord, add_folder_camera
+from .cameras_io import CameraRecord, add_folder_camera, image_reference
 from .confidence import check_min_confidence
 from .depth_io import read_rgb
 from .errors import DepthPngRangeWarning, MvdepthError, MvdepthWarning, NoBaselineWarning, file_error
@@ -112,7 +112,8 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
     out_dir = ensure_out_dir(out_dir)
     stem = paths[0].stem
     outputs = write_frame_outputs(out_dir, stem, inv, depth_scale, conf, min_confidence)
-    add_folder_camera(out_dir, CameraRecord(stem, inv.shape[1], inv.shape[0], Ks[0], world_T_cams[0]),
+    add_folder_camera(out_dir, CameraRecord(stem, inv.shape[1], inv.shape[0], Ks[0], world_T_cams[0],
+                                            image=image_reference(paths[0], out_dir)),
                       lambda s: output_paths(out_dir, s)[0].is_file())  # its EXR: written last
     if outputs.n_clipped:
         warnings.warn(f"{outputs.depth_png}: {outputs.n_clipped} pixels have depths {png_range_note(depth_scale)} "

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import StagedFile
-from .cameras_io import CameraRecord, camera_units, frame_timestamp, write_folder_cameras
+from .cameras_io import CameraRecord, camera_units, frame_timestamp, image_reference, write_folder_cameras
 from .confidence import confidence_codes, masked_inverse_depth
 from .datasets import Sequence
 from .depth_io import PlyStream, inverse_to_depth, read_exr, write_ply
@@ -224,7 +224,9 @@ class FrameRecorder:
             world_T_cam = np.array(f.world_T_cam, np.float64)
             world_T_cam[:3, 3] /= unit
             records.append(CameraRecord(f.name, w, h, np.array(f.K, np.float64), world_T_cam,
-                                        frame_timestamp(f.name, position(self.seq, i), f.timestamp)))
+                                        frame_timestamp(f.name, position(self.seq, i), f.timestamp),
+                                        image=image_reference(f.image_path, self.out),
+                                        undistorted=f.undistort is not None))
         return records
 
     def commit(self) -> None:

@@ -54,6 +54,20 @@ def test_cameras_round_trip_gives_the_poses_and_K_written(tmp_path: Path) -> Non
     # without timestamps: each frame's place in the list
     write_folder_cameras(tmp_path, [replace(r, timestamp=None) for r in records])
     assert list(read_trajectory(tmp_path / TRAJECTORY_TXT)[0]) == [0, 1, 2, 3]
+    # the source images, where recorded, and whether they were undistorted
+    with_images = [replace(r, image=f"../rgb/{r.stem}.png", undistorted=k % 2 == 1) for k, r in enumerate(records)]
+    write_folder_cameras(tmp_path, with_images)
+    assert [(r.image, r.undistorted) for r in read_cameras(tmp_path)] == [(r.image, r.undistorted) for r in with_images]
+    raw = json.loads((tmp_path / CAMERAS_JSON).read_text())
+    assert raw["frames"][0]["image"] == "../rgb/frame-000000.png" and "undistorted" not in raw["frames"][0]
+    assert raw["frames"][1]["undistorted"] is True
+
+
+def test_image_references_are_relative_to_the_cameras_folder(tmp_path: Path) -> None:
+    from mvdepth_cli.cameras_io import image_reference
+
+    assert image_reference(tmp_path / "in" / "rgb" / "a.png", tmp_path / "out") == "../in/rgb/a.png"
+    assert image_reference(tmp_path / "out" / "a.png", tmp_path / "out") == "a.png"
 
 
 def test_trajectory_timestamps_are_tum_times_or_indices() -> None:
@@ -78,6 +92,12 @@ def test_trajectory_timestamps_are_tum_times_or_indices() -> None:
     ('{"version": 1, "units": "m", "depth_unit_m": 1, "frames": [{"stem": "a", "width": 4, "height": 4, '
      '"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "world_T_cam": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], '
      '[0, 0, 0, 1]]}]}', "rigid"),
+    ('{"version": 1, "units": "m", "depth_unit_m": 1, "frames": [{"stem": "a", "width": 4, "height": 4, '
+     '"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "world_T_cam": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], '
+     '[0, 0, 0, 1]], "image": 5}]}', "image must be"),
+    ('{"version": 1, "units": "m", "depth_unit_m": 1, "frames": [{"stem": "a", "width": 4, "height": 4, '
+     '"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "world_T_cam": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], '
+     '[0, 0, 0, 1]], "undistorted": "yes"}]}', "undistorted must be"),
 ])
 def test_malformed_cameras_files_give_one_line_errors(tmp_path: Path, text: str, needle: str) -> None:
     path = tmp_path / CAMERAS_JSON
@@ -111,6 +131,7 @@ def test_predict_writes_the_camera_of_its_reference(tmp_path: Path) -> None:
     assert (cam.width, cam.height) == (ref_rgb.shape[1], ref_rgb.shape[0])
     np.testing.assert_allclose(cam.K, K, atol=1e-6)  # as the K file holds it (6 decimals)
     np.testing.assert_allclose(cam.world_T_cam, world_T_ref, atol=1e-9)
+    assert (out / cam.image).resolve() == Path(first["images"][0]).resolve() and not cam.undistorted
     assert load_cameras(out).units == "m"
     stamps, _ = read_trajectory(out / TRAJECTORY_TXT)
     assert list(stamps) == [0, 1]

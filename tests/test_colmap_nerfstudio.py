@@ -329,3 +329,15 @@ def test_colmap_images_txt_given_as_a_pose_file_points_to_the_colmap_format(tmp_
     (folder / "sparse" / "1").mkdir()
     colmap_model(scene).write_binary(str(folder / "sparse" / "1"))
     assert "other models beside it not used: 1" in " ".join(open_sequence(folder, scale=1.0).notes)
+
+
+def test_cameras_json_names_the_source_images_and_says_they_were_undistorted(tmp_path: Path, scene: dict) -> None:
+    from mvdepth_cli.cameras_io import read_cameras
+
+    folder = write_colmap(tmp_path / "p", scene, binary=True, model="SIMPLE_RADIAL", extra=(-0.1,))
+    result = _sequence(folder, tmp_path, "--scale", "1")
+    assert result.exit_code == 0, result.output
+    cams = read_cameras(tmp_path / "out")
+    assert cams and all(c.undistorted for c in cams)  # K is the undistorted image's, not the file's
+    for c in cams:
+        assert (tmp_path / "out" / c.image).resolve() == (folder / "images" / f"{c.stem}.png").resolve()

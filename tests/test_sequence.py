@@ -142,6 +142,8 @@ def test_cameras_describe_the_processed_frames_with_the_poses_and_K_used(referen
     poses = hand_path()
     for k, cam in enumerate(cams, start=2):
         assert (cam.width, cam.height) == (W, H)
+        assert (out / cam.image).resolve() == next((hand_folder / "images").glob(f"{cam.stem}.*")).resolve()
+        assert not cam.undistorted
         np.testing.assert_allclose(cam.K, K, atol=1e-9)
         np.testing.assert_allclose(cam.world_T_cam, poses[k], atol=1e-9)
     stamps, trajectory = read_trajectory(out / "trajectory.txt")

@@ -108,9 +108,19 @@ def reference(dataset: Path, weights: Path, tmp_path_factory: pytest.TempPathFac
 
 
 def files_of(folder: Path) -> dict[str, bytes]:
-    """Every file below `folder` but timing.json and the lock, by relative path."""
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+    """Every file below `folder` but timing.json and the lock, by relative path (cameras.json with
+    its image paths resolved: they are relative to where it is)."""
+    return {str(p.relative_to(folder)): _contents(p) for p in sorted(folder.rglob("*"))
             if p.is_file() and p.name not in ("timing.json", ".mvdepth.lock")}
+
+
+def _contents(path: Path) -> bytes:
+    if path.name != "cameras.json":
+        return path.read_bytes()
+    doc = json.loads(path.read_text())
+    for frame in doc["frames"]:
+        frame["image"] = str((path.parent / frame["image"]).resolve())
+    return json.dumps(doc).encode()
 
 
 def assert_same_files(out: Path, ref: Path) -> None:
