@@ -108,8 +108,10 @@ THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 KINDS = ("ordinary", "clean", "light", "ordinary+pose", "clean+pose", "light+pose")  # the choice's
 ONE_FRAME = "-1"  # a kind's suffix for one measurement frame instead of two (occlusions one side has no view of)
 WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (`SceneGenerator(baseline_scale=...)`)
-VERY_WIDE_BASELINE = "-vwide"  # and for baselines x VERY_WIDE_SCALE: 2-10 px between planes at 320x256, as in
-VERY_WIDE_SCALE = 6.0  # the Middlebury pairs (median 4.6 px a plane)
+# and for baselines x VERY_WIDE_SCALE: 2-10 px between planes at 320x256, as in the Middlebury pairs
+# (median 4.6 px a plane)
+VERY_WIDE_BASELINE = "-vwide"
+VERY_WIDE_SCALE = 6.0
 BASELINE_SUFFIXES = {WIDE_BASELINE: WIDE_BASELINE_SCALE, VERY_WIDE_BASELINE: VERY_WIDE_SCALE}  # suffix -> factor
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
               "clean-1-wide", "ordinary-vwide", "clean-1-vwide")  # --kinds may add them

@@ -117,7 +117,8 @@ def main() -> int:
         mean = np.nanmean(accuracy[name], 0)
         ratios = [a / b for a, b in zip(ms[name], ms["torch-fp32"])]
         result["rows"][name] = {"ms_rounds": ms[name], "ms": float(np.median(ms[name])),
-                                "ratio_to_torch_fp32_rounds": ratios, "l1_rel": mean[0], "l1_inv": mean[1], "cp": mean[2]}
+                                "ratio_to_torch_fp32_rounds": ratios, "l1_rel": mean[0], "l1_inv": mean[1],
+                                "cp": mean[2]}
         print(f"{name:18s} {np.median(ms[name]):22.1f} {np.median(ms[name]) / ref:13.2f} "
               f"{min(ratios):.2f}-{max(ratios):.2f}   {mean[0]:.4f}  {mean[1]:.4f}  {mean[2]:.2f}")
     if args.json:

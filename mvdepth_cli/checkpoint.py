@@ -184,7 +184,8 @@ def load_model(path: str | Path | None = None) -> tuple[MVDepthNet, ModelSetting
     path = DEFAULT_WEIGHTS if path is None else Path(path)
     if not path.exists():
         if path in SHIPPED_NAMES:
-            raise MvdepthError(f"{path}: the shipped model '{SHIPPED_NAMES[path]}' is not installed; pass --weights FILE")
+            raise MvdepthError(f"{path}: the shipped model '{SHIPPED_NAMES[path]}' is not installed; "
+                               "pass --weights FILE")
         raise file_error(path, "weights file not found")
     if path.stat().st_size == 0:
         raise file_error(path, "weights file is empty")

@@ -62,7 +62,7 @@ def model_info(predictor: Predictor) -> dict:
     s = predictor.settings
     info: dict = {"method": predictor.method, "mvdepth_version": __version__}
     if predictor.method in NETWORK_METHODS:
-        path = getattr(predictor, "weights_path", None)
+        path = predictor.weights_path
         digest = _sha256_16(path) if path is not None and path.is_file() else None
         info.update(weights=None if path is None else weights_name(path),
                     weights_sha256=digest, source=s.source, width=s.width, cost_rank=s.cost_rank,

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from .errors import MvdepthError
 from .outputs import ensure_out_dir
 from .methods import cost_options, occlusion_options
-from .predictor import NETWORK_METHODS, Predictor
+from .predictor import Predictor
 from .sequence import SequenceResult, run_sequence
 from .sequence_plan import SUMMARY_JSON, SequenceConfig
 from .sequence_report import model_info
@@ -117,7 +117,7 @@ def _predictor(config: SequenceConfig, launch: Launch) -> tuple[Predictor, Seque
     predictor = Predictor(weights=config.weights, device=device, precision=config.precision, method=config.method,
                           **cost_options(config.method, config.cost),
                           **occlusion_options(config.method, config.occlusions))
-    if config.weights is None and predictor.method in NETWORK_METHODS:
+    if config.weights is None and predictor.weights_path is not None:  # a method that runs the network
         config = replace(config, weights=predictor.weights_path)
     return predictor, config, model_info(predictor)
 
