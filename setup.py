@@ -6,4 +6,4 @@ numpy / torch code instead (slower, same numbers).
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("mvdepth_cli._native", ["mvdepth_cli/_native.c"],
-                             extra_compile_args=["-O3", "-std=c11"], optional=True)])
+                             extra_compile_args=["-O3", "-std=c11", "-fno-math-errno"], optional=True)])

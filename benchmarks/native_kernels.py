@@ -2,8 +2,8 @@
 """Each compiled kernel (`mvdepth_cli/_native.c`) against the numpy / torch code that runs without
 it, on the same inputs in the same run: median ms of both and the ratio (numpy / compiled; above 1:
 the C pays). Per frame of `sequence` / `predict` at the output resolution: inverse depth to depth,
-uint16 depth codes, the metric sums; and the SGM and hybrid-refinement paths at 320x256 (sweep,
-rows, selection). `speed.py` prints the same table. (The preview's percentile range and palette
+uint16 depth codes, the metric sums; the SGM and hybrid-refinement paths at 320x256 (sweep,
+rows, selection); and the hybrid's image preparation at 320x256 (local contrast, padded images). `speed.py` prints the same table. (The preview's percentile range and palette
 levels had kernels too; measured 0.9-1.1x and 1.2-1.6x here, they were removed in #16.)
 
     python benchmarks/native_kernels.py [--size 640x480] [--reps 50] [--json FILE]
@@ -20,6 +20,8 @@ import numpy as np
 
 from mvdepth_cli import native
 from mvdepth_cli.classical import sgm_inverse_depth
+from mvdepth_cli.contrast import local_contrast
+from mvdepth_cli.cost_volume import padded_images
 from mvdepth_cli.depth_io import depth_to_uint16, inverse_to_depth
 from mvdepth_cli.geometry import inverse_depth_planes
 from mvdepth_cli.metrics import depth_metrics
@@ -68,10 +70,24 @@ def sgm_kernels(width: int = 320, height: int = 256, n_planes: int = 64) -> dict
     lo = window_planes(prior, inv_depths, 7)
     window = (3 * rng.random((height, width, 15))).astype(np.float32)
     total = window_sgm_aggregate(window, lo, 0.2, 0.8, threads=1)
+    lo3 = window_planes(prior, inv_depths, 3)
+    window3 = np.ascontiguousarray(window[..., :7])
     return {
         "sgm (pixel_rows + sgm_pass + select_minimum)": lambda: sgm_inverse_depth(cost, inv_depths, threads=1),
         "window_sgm_pass (+-7 planes)": lambda: window_sgm_aggregate(window, lo, 0.2, 0.8, threads=1),
+        "window_sgm_pass (+-3 planes)": lambda: window_sgm_aggregate(window3, lo3, 0.2, 0.8, threads=1),
         "window_select (+-7 planes)": lambda: select_in_window(total, lo, inv_depths, prior, window, 0.5, threads=1),
+    }
+
+
+def image_kernels(width: int = 320, height: int = 256) -> dict[str, Callable[[], object]]:
+    """The hybrid's preparation of three images on one thread: local contrast (sigma 3 px) and the
+    cost kernels' zero-bordered 4-channel copies (`padded_images`)."""
+    rng = np.random.default_rng(2)
+    imgs = [rng.uniform(-2.0, 2.0, (height, width, 3)).astype(np.float32) for _ in range(3)]
+    return {
+        "local_contrast (3 images)": lambda: [local_contrast(img, 3.0, threads=1) for img in imgs],
+        "padded_images (3 images)": lambda: padded_images(imgs[0], imgs[1:]),
     }
 
 
@@ -92,7 +108,8 @@ def run(width: int = 640, height: int = 480, reps: int = 50) -> dict[str, list[d
     if not native.available():
         raise SystemExit("the compiled kernels were not built: nothing to compare")
     return {f"per frame, {width}x{height}": compare(frame_kernels(width, height), reps),
-            "SGM, 320x256x64, 1 thread": compare(sgm_kernels(), max(3, reps // 10))}
+            "SGM, 320x256x64, 1 thread": compare(sgm_kernels(), max(3, reps // 10)),
+            "images, 320x256x3, 1 thread": compare(image_kernels(), max(3, reps // 5))}
 
 
 def print_tables(tables: dict[str, list[dict]]) -> None:

@@ -559,7 +559,10 @@ HOT static void window_select(const float *total, const float *cost, const int *
 #ifdef HAVE_AVX2_PATH
 /* `window_sgm_pass` for kp = 8, 16, 24 or 32 labels (one to four AVX2 vectors), the same arithmetic in the
  * same order: a path step is six unaligned loads of the predecessor's slot (in place, shifted by
- * its window's offset), three minima and two adds per vector, and a horizontal minimum. */
+ * its window's offset), three minima and two adds per vector, and a horizontal minimum. The body is
+ * compiled once per vector count (NV a constant: the vectors stay in registers), a pixel's costs
+ * and totals are masked loads and stores (no call to memcpy), and the slots are whole 32-byte lines
+ * (pads of kp + 8 labels: the stores are aligned). */
 AVX2 static inline float hmin8(__m256 v) {
     __m128 m = _mm_min_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
     m = _mm_min_ps(m, _mm_movehl_ps(m, m));
@@ -567,33 +570,44 @@ AVX2 static inline float hmin8(__m256 v) {
     return _mm_cvtss_f32(m);
 }
 
-AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *total, int h, int w, int k, int kp,
-                                     float p1, float p2, int backward, unsigned mask, int accumulate) {
-    const int pad = kp + 1, slot = kp + 2 * pad, nv = kp / 8;
-    float *state = malloc(sizeof(float) * (size_t)2 * 4 * w * slot);
+AVX2 __attribute__((always_inline)) static inline int window_sgm_body(const float *cost, const int *lo, float *total,
+                                                                       int h, int w, int k, float p1, float p2,
+                                                                       int backward, unsigned mask, int accumulate,
+                                                                       const int NV) {
+    const int kp = 8 * NV, pad = kp + 8, slot = kp + 2 * pad;
+    const size_t n_state = (size_t)2 * 4 * w * slot;
+    float *state = aligned_alloc(32, sizeof(float) * n_state);
     float *mins = malloc(sizeof(float) * (size_t)2 * 4 * w);
     if (state == NULL || mins == NULL) {
         free(state);
         free(mins);
         return -1;
     }
-    for (size_t i = 0; i < (size_t)2 * 4 * w * slot; i++) state[i] = INFINITY;
-    float cbuf[32], sbuf[32];
-    for (int j = 0; j < 32; j++) cbuf[j] = INFINITY;
-    const __m256 vp1 = _mm256_set1_ps(p1);
+    for (size_t i = 0; i < n_state; i++) state[i] = INFINITY;
+    /* lane j of vector v is label 8 v + j: loaded and stored where < k, +inf past it */
+    __m256i live[4];
+    for (int v = 0; v < NV; v++) {
+        const __m256i lane = _mm256_add_epi32(_mm256_set1_epi32(8 * v), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+        live[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(k), lane);
+    }
+    const __m256 inf = _mm256_set1_ps(INFINITY), vp1 = _mm256_set1_ps(p1);
     const int s = backward ? -1 : 1;
 #define SLOT(row, dir, x) (state + ((((size_t)(row) * 4 + (dir)) * w) + (x)) * slot + pad)
 #define MIN(row, dir, x) (mins[(((size_t)(row) * 4 + (dir)) * w) + (x)])
+    /* lanes moved by one label: left = a[j - 1] takes lane 7 of the vector before, right = a[j + 1] lane 0 of the next */
+    const __m256i up = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6), down = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
+    const __m256i last = _mm256_set1_epi32(7);
     for (int i = 0; i < h; i++) {
         const int y = backward ? h - 1 - i : i;
         const int cur = i & 1, prv = cur ^ 1;
+        __m256 along[4] = {inf, inf, inf, inf}; /* path 0's states at the pixel before (its predecessor) */
         for (int jx = 0; jx < w; jx++) {
             const int x = backward ? w - 1 - jx : jx;
             const size_t p = (size_t)y * w + x;
-            memcpy(cbuf, cost + p * k, sizeof(float) * (size_t)k);
+            const float *cp = cost + p * k;
             __m256 c[4], sum[4];
-            for (int v = 0; v < nv; v++) {
-                c[v] = _mm256_loadu_ps(cbuf + 8 * v);
+            for (int v = 0; v < NV; v++) {
+                c[v] = _mm256_blendv_ps(inf, _mm256_maskload_ps(cp + 8 * v, live[v]), _mm256_castsi256_ps(live[v]));
                 sum[v] = _mm256_setzero_ps();
             }
             for (int dir = 0; dir < 4; dir++) {
@@ -603,18 +617,33 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
                 float *o = SLOT(cur, dir, x);
                 __m256 out[4];
                 if (!has) {
-                    for (int v = 0; v < nv; v++) out[v] = c[v];
+                    for (int v = 0; v < NV; v++) out[v] = c[v];
                 } else {
                     const int shift = lo[p] - lo[(size_t)py * w + px];
                     const float m = MIN(row, dir, px);
                     const __m256 vm = _mm256_set1_ps(m);
                     if (shift > kp || shift < -kp) {
                         const __m256 jump = _mm256_set1_ps((m + p2) - m);
-                        for (int v = 0; v < nv; v++) out[v] = _mm256_add_ps(c[v], jump);
+                        for (int v = 0; v < NV; v++) out[v] = _mm256_add_ps(c[v], jump);
+                    } else if (dir == 0 && shift == 0) {
+                        /* the same numbers as the loads below, from registers: a load of the slot
+                         * just stored, shifted by a label, would wait for the store to retire */
+                        const __m256 cap = _mm256_set1_ps(m + p2);
+                        for (int v = 0; v < NV; v++) {
+                            const __m256 mid = along[v];
+                            const __m256 before = v > 0 ? _mm256_permutevar8x32_ps(along[v - 1], last) : inf;
+                            const __m256 after = v + 1 < NV ? _mm256_broadcastss_ps(_mm256_castps256_ps128(along[v + 1])) : inf;
+                            const __m256 a_lo = _mm256_blend_ps(_mm256_permutevar8x32_ps(mid, up), before, 0x01);
+                            const __m256 a_hi = _mm256_blend_ps(_mm256_permutevar8x32_ps(mid, down), after, 0x80);
+                            const __m256 left = _mm256_add_ps(a_lo, vp1);
+                            const __m256 right = _mm256_add_ps(a_hi, vp1);
+                            const __m256 best = _mm256_min_ps(_mm256_min_ps(left, right), mid);
+                            out[v] = _mm256_add_ps(c[v], _mm256_sub_ps(_mm256_min_ps(best, cap), vm));
+                        }
                     } else {
                         const float *a = SLOT(row, dir, px) + shift;
                         const __m256 cap = _mm256_set1_ps(m + p2);
-                        for (int v = 0; v < nv; v++) {
+                        for (int v = 0; v < NV; v++) {
                             const __m256 mid = _mm256_loadu_ps(a + 8 * v);
                             const __m256 left = _mm256_add_ps(_mm256_loadu_ps(a + 8 * v - 1), vp1);
                             const __m256 right = _mm256_add_ps(_mm256_loadu_ps(a + 8 * v + 1), vp1);
@@ -624,19 +653,19 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
                     }
                 }
                 __m256 lowest = out[0];
-                for (int v = 0; v < nv; v++) {
-                    _mm256_storeu_ps(o + 8 * v, out[v]);
+                for (int v = 0; v < NV; v++) {
+                    _mm256_store_ps(o + 8 * v, out[v]);
                     sum[v] = _mm256_add_ps(sum[v], out[v]);
                     lowest = _mm256_min_ps(lowest, out[v]);
+                    if (dir == 0) along[v] = out[v];
                 }
                 MIN(cur, dir, x) = hmin8(lowest);
             }
-            for (int v = 0; v < nv; v++) _mm256_storeu_ps(sbuf + 8 * v, sum[v]);
             float *t = total + p * k;
-            if (accumulate)
-                for (int j = 0; j < k; j++) t[j] += sbuf[j];
-            else
-                for (int j = 0; j < k; j++) t[j] = sbuf[j];
+            for (int v = 0; v < NV; v++) {
+                const __m256 value = accumulate ? _mm256_add_ps(_mm256_maskload_ps(t + 8 * v, live[v]), sum[v]) : sum[v];
+                _mm256_maskstore_ps(t + 8 * v, live[v], value);
+            }
         }
     }
 #undef SLOT
@@ -644,6 +673,16 @@ AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *to
     free(state);
     free(mins);
     return 0;
+}
+
+AVX2 static int window_sgm_pass_avx2(const float *cost, const int *lo, float *total, int h, int w, int k, int kp,
+                                     float p1, float p2, int backward, unsigned mask, int accumulate) {
+    switch (kp / 8) {
+    case 1: return window_sgm_body(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate, 1);
+    case 2: return window_sgm_body(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate, 2);
+    case 3: return window_sgm_body(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate, 3);
+    default: return window_sgm_body(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate, 4);
+    }
 }
 #endif
 
@@ -1264,6 +1303,207 @@ static PyObject *py_fill_background(PyObject *self, PyObject *args) {
     return result(rc);
 }
 
+/* ---------------------------------------------------------------- padded images ----------- */
+/* `cost_volume.padded_images`: an H x W x 3 float32 image into H + before + after rows of
+ * W + before + after 4-float pixels (channel 3 and the border 0), as numpy's strided copy does it. */
+HOT static void pad_rgb4(const float *restrict src, float *restrict dst, int h, int w, int before, int after) {
+    const int wp = w + before + after;
+    for (int y = 0; y < h + before + after; y++) {
+        float *row = dst + (size_t)y * wp * 4;
+        if (y < before || y >= h + before) {
+            memset(row, 0, sizeof(float) * (size_t)wp * 4);
+            continue;
+        }
+        memset(row, 0, sizeof(float) * (size_t)before * 4);
+        const float *in = src + (size_t)(y - before) * w * 3;
+        float *out = row + (size_t)before * 4;
+        for (int x = 0; x < w; x++) {
+            out[4 * x] = in[3 * x];
+            out[4 * x + 1] = in[3 * x + 1];
+            out[4 * x + 2] = in[3 * x + 2];
+            out[4 * x + 3] = 0.0f;
+        }
+        memset(row + (size_t)(before + w) * 4, 0, sizeof(float) * (size_t)after * 4);
+    }
+}
+
+static PyObject *py_pad_rgb4(PyObject *self, PyObject *args) {
+    Py_buffer src, dst;
+    int h, w, before, after;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*w*iiii", &src, &dst, &h, &w, &before, &after)) return NULL;
+    int rc = 0;
+    if (h < 1 || w < 1 || before < 0 || after < 0) {
+        PyErr_SetString(PyExc_ValueError, "pad_rgb4: bad sizes");
+        rc = -2;
+    } else if (check_len(&src, (size_t)h * w * 3, 4, "src") ||
+               check_len(&dst, (size_t)(h + before + after) * (w + before + after) * 4, 4, "dst")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        pad_rgb4(src.buf, dst.buf, h, w, before, after);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&src);
+    PyBuffer_Release(&dst);
+    return result(rc);
+}
+
+/* ---------------------------------------------------------------- local contrast ---------- */
+/* `contrast.local_contrast` of an image of H rows of W pixels of C interleaved float32 channels:
+ * (I - G*I) / (sqrt(G*(I - G*I)^2) + floor), G the separable symmetric kernel g of 2 r + 1 taps
+ * (the Gaussian OpenCV's GaussianBlur uses), borders mirrored without the edge pixel (OpenCV's
+ * BORDER_REFLECT_101), a row pass then a column pass, float32 sums: OpenCV's numbers to float32
+ * rounding (its sums run in another order). Scratch: thread-local (the row pass's output, the
+ * squares). */
+static int reflect101(int p, int n) {
+    if (n == 1) return 0;
+    while (p < 0 || p >= n) p = p < 0 ? -p : 2 * (n - 1) - p;
+    return p;
+}
+
+/* out[i] = sum_t g[t] in[t][i] for i < n: the taps' rows in[t] (an image row shifted by t pixels, or
+ * the image rows around an output row), with GCC's vectors 64 outputs at a time in four sums held in
+ * registers (512-bit or 256-bit ones, as the clone's instructions allow; four, so that the adds'
+ * latency overlaps), then 16, then one. */
+#if defined(__GNUC__)
+/* only ever inlined, so no vector crosses a call (GCC warns of the ABI at the end of the file) */
+#pragma GCC diagnostic ignored "-Wpsabi"
+typedef float f16v __attribute__((vector_size(64)));
+#define INLINE __attribute__((always_inline)) static inline
+INLINE f16v load16(const float *p) {
+    f16v v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+#endif
+
+#if defined(__GNUC__)
+INLINE void taps_sum(const float *const *in, const float *g, int taps, float *restrict out, int n) {
+#else
+static inline void taps_sum(const float *const *in, const float *g, int taps, float *restrict out, int n) {
+#endif
+    int i = 0;
+#if defined(__GNUC__)
+    for (; i + 64 <= n; i += 64) {
+        f16v a0 = g[0] * load16(in[0] + i), a1 = g[0] * load16(in[0] + i + 16);
+        f16v a2 = g[0] * load16(in[0] + i + 32), a3 = g[0] * load16(in[0] + i + 48);
+        for (int t = 1; t < taps; t++) {
+            const float *row = in[t] + i;
+            a0 += g[t] * load16(row);
+            a1 += g[t] * load16(row + 16);
+            a2 += g[t] * load16(row + 32);
+            a3 += g[t] * load16(row + 48);
+        }
+        memcpy(out + i, &a0, sizeof a0);
+        memcpy(out + i + 16, &a1, sizeof a1);
+        memcpy(out + i + 32, &a2, sizeof a2);
+        memcpy(out + i + 48, &a3, sizeof a3);
+    }
+    for (; i + 16 <= n; i += 16) {
+        f16v acc = g[0] * load16(in[0] + i);
+        for (int t = 1; t < taps; t++) acc += g[t] * load16(in[t] + i);
+        memcpy(out + i, &acc, sizeof acc);
+    }
+#endif
+    for (; i < n; i++) {
+        float acc = g[0] * in[0][i];
+        for (int t = 1; t < taps; t++) acc += g[t] * in[t][i];
+        out[i] = acc;
+    }
+}
+
+/* Rows a0..a1-1 of src filtered along the rows into dst (row a0 first); pad: (w + 2 r) c floats,
+ * rows: 2 r + 1 pointers. */
+HOT static void blur_rows(const float *src, float *dst, int a0, int a1, int w, int c, const float *g, int r, float *pad,
+                          const float **rows) {
+    const int n = w * c, taps = 2 * r + 1;
+    for (int t = 0; t < taps; t++) rows[t] = pad + (size_t)t * c;
+    for (int y = a0; y < a1; y++) {
+        const float *row = src + (size_t)y * n;
+        memcpy(pad + (size_t)r * c, row, sizeof(float) * (size_t)n);
+        for (int x = -r; x < w + r; x += x == -1 ? w + 1 : 1) { /* the mirrored borders */
+            const float *from = row + (size_t)reflect101(x, w) * c;
+            for (int ch = 0; ch < c; ch++) pad[(x + r) * c + ch] = from[ch];
+        }
+        taps_sum(rows, g, taps, dst + (size_t)(y - a0) * n, n);
+    }
+}
+
+/* Rows o0..o1-1 of an image of h rows filtered along the columns into dst (row o0 first), from src
+ * holding its rows s0.. (every row the taps reach, mirrored); rows: 2 r + 1 pointers. */
+HOT static void blur_cols(const float *src, int s0, float *dst, int o0, int o1, int h, int w, int c, const float *g,
+                          int r, const float **rows) {
+    const int n = w * c, taps = 2 * r + 1;
+    for (int y = o0; y < o1; y++) {
+        for (int t = 0; t < taps; t++) rows[t] = src + (size_t)(reflect101(y - r + t, h) - s0) * n;
+        taps_sum(rows, g, taps, dst + (size_t)(y - o0) * n, n);
+    }
+}
+
+/* Output rows y0..y1-1 of `contrast.local_contrast` (whole image: 0..h): the local means of the
+ * rows within r of them (the rows their second blur reaches), from the row pass of the rows within
+ * 2 r; any split into row bands gives the same numbers. */
+HOT static int local_contrast(const float *img, float *out, int h, int w, int c, const float *g, int r, float floor_,
+                              int y0, int y1) {
+    const size_t n = (size_t)w * c;
+    const int e0 = y0 - r > 0 ? y0 - r : 0, e1 = y1 + r < h ? y1 + r : h; /* rows whose centred values are needed */
+    const int a0 = e0 - r > 0 ? e0 - r : 0, a1 = e1 + r < h ? e1 + r : h; /* rows their means reach */
+    const size_t na = (size_t)(a1 - a0) * n, ne = (size_t)(e1 - e0) * n;
+    float *rows = scratch(0, (na + ne + (size_t)(w + 2 * r) * c) * sizeof(float));
+    float *centred = scratch(1, 2 * ne * sizeof(float));
+    const float **taps = malloc(sizeof(float *) * (size_t)(2 * r + 1));
+    if (!rows || !centred || !taps) {
+        free(taps);
+        return -1;
+    }
+    float *squares = rows + na, *pad = squares + ne, *var = centred + ne;
+    blur_rows(img, rows, a0, a1, w, c, g, r, pad, taps);
+    blur_cols(rows, a0, centred, e0, e1, h, w, c, g, r, taps); /* the local means */
+    const float *img_e = img + (size_t)e0 * n;
+    for (size_t i = 0; i < ne; i++) {
+        const float d = img_e[i] - centred[i];
+        centred[i] = d;
+        var[i] = d * d;
+    }
+    blur_rows(var, squares, 0, e1 - e0, w, c, g, r, pad, taps); /* var's rows are e0.., squares' too */
+    blur_cols(squares, e0, var, y0, y1, h, w, c, g, r, taps);
+    free(taps);
+    const size_t no = (size_t)(y1 - y0) * n;
+    const float *cen_o = centred + (size_t)(y0 - e0) * n;
+    float *out_o = out + (size_t)y0 * n;
+    for (size_t i = 0; i < no; i++) {
+        const float v = var[i] > 0.0f ? var[i] : 0.0f;
+        out_o[i] = cen_o[i] / (sqrtf(v) + floor_);
+    }
+    return 0;
+}
+
+static PyObject *py_local_contrast(PyObject *self, PyObject *args) {
+    Py_buffer img, out, g;
+    int h, w, c, r;
+    float floor_;
+    (void)self;
+    int y0, y1;
+    if (!PyArg_ParseTuple(args, "y*w*y*iiiifii", &img, &out, &g, &h, &w, &c, &r, &floor_, &y0, &y1)) return NULL;
+    int rc = 0;
+    if (h < 1 || w < 1 || c < 1 || r < 0 || y0 < 0 || y1 > h || y0 >= y1) {
+        PyErr_SetString(PyExc_ValueError, "local_contrast: bad sizes");
+        rc = -2;
+    } else if (check_len(&img, (size_t)h * w * c, 4, "img") || check_len(&out, (size_t)h * w * c, 4, "out") ||
+               check_len(&g, (size_t)2 * r + 1, 4, "g")) {
+        rc = -2;
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        rc = local_contrast(img.buf, out.buf, h, w, c, g.buf, r, floor_, y0, y1);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&img);
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&g);
+    return result(rc);
+}
+
 static PyMethodDef methods[] = {
     {"sgm_pass", py_sgm_pass, METH_VARARGS,
      "sgm_pass(cost, total, h, w, d, e, p1, p2, backward, mask, accumulate): one raster pass of up to 4 SGM paths"},
@@ -1287,6 +1527,10 @@ static PyMethodDef methods[] = {
      "unseen_frame(inv, first, last, r0, r1, h, w, hm, wm, tol, seen): z-buffer visibility in one frame"},
     {"fill_background", py_fill_background, METH_VARARGS,
      "fill_background(inv, mask, out, h, w, rank): masked pixels from the rank-th lowest of 8 paths"},
+    {"pad_rgb4", py_pad_rgb4, METH_VARARGS,
+     "pad_rgb4(src, dst, h, w, before, after): H x W x 3 -> zero-bordered 4-channel pixels"},
+    {"local_contrast", py_local_contrast, METH_VARARGS,
+     "local_contrast(img, out, g, h, w, c, r, floor, y0, y1): rows y0..y1-1 of (I - G*I) / (sqrt(G*(I - G*I)^2) + floor)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -174,6 +174,14 @@ def padded_images(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray]) -> t
     """The compiled kernels' images: 4-channel pixels (one SSE load per tap pair), and measurement
     images with a border of zeros (taps outside read 0 without a branch: 1 pixel before, 2 after)."""
     h, w = ref_hw3.shape[:2]
+    kernel = native.kernel("pad_rgb4")
+    if kernel is not None:  # the same copies, without numpy's slow strided one
+        def pad(img_hw3: np.ndarray, before: int, after: int) -> np.ndarray:
+            out = np.empty((h + before + after, w + before + after, 4), np.float32)
+            kernel(np.ascontiguousarray(img_hw3, dtype=np.float32), out, h, w, before, after)
+            return out
+
+        return pad(ref_hw3, 0, 0), [pad(m, 1, 2) for m in meas_list_hw3]
     ref4 = np.zeros((h, w, 4), np.float32)
     ref4[..., :3] = ref_hw3
     padded = []

@@ -66,6 +66,13 @@ def using(enabled: bool) -> Iterator[None]:
         use_native(before)
 
 
+def workers(threads: int | None) -> int:
+    """Threads for the compiled kernels: `threads`, or (None) this machine's cores (at most 8)."""
+    if threads is None:
+        return max(1, min(os.cpu_count() or 1, 8))
+    return int(threads)
+
+
 def spans(n: int, parts: int) -> list[tuple[int, int]]:
     """[0, n) cut into min(parts, n) (at least 1) contiguous (start, stop) pieces of near-equal size."""
     edges = [round(k * n / max(1, min(parts, n))) for k in range(max(1, min(parts, n)) + 1)]

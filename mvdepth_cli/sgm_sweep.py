@@ -9,7 +9,6 @@ Pixel rows: (H*W, D + 1) float32, one row of plane costs per pixel (row-major) a
 """
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
@@ -202,9 +201,7 @@ def raster_passes(directions: Sequence[tuple[int, int]], like: np.ndarray, run_p
 
 def kernel_workers(threads: int | None) -> int:
     """Threads for the compiled kernels: `threads`, or (None) this machine's cores (at most 8)."""
-    if threads is None:
-        return max(1, min(os.cpu_count() or 1, 8))
-    return int(threads)
+    return native.workers(threads)
 
 
 def path_directions(paths: int, directions: Sequence[tuple[int, int]] | None) -> Sequence[tuple[int, int]]:

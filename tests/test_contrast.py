@@ -1,14 +1,18 @@
 """Local contrast normalisation (`contrast.local_contrast`): closed forms (a flat image is 0, a gain
 and an offset change nothing once the floor scales with the gain, a step edge is odd about it) and
-bad input."""
+bad input; the compiled kernel against OpenCV's filters (every closed-form test runs on both:
+conftest's `backend` fixture) and its row bands against one band."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
-from mvdepth_cli.contrast import local_contrast
+from mvdepth_cli import native
+from mvdepth_cli.contrast import gaussian_taps, local_contrast
 
 
+@pytest.mark.usefixtures("backend")
 def test_a_flat_image_is_zero_and_shapes_are_kept() -> None:
     flat = np.full((20, 30, 3), 0.7, np.float32)
     out = local_contrast(flat)
@@ -17,6 +21,7 @@ def test_a_flat_image_is_zero_and_shapes_are_kept() -> None:
     assert local_contrast(flat[..., 0]).shape == (20, 30)
 
 
+@pytest.mark.usefixtures("backend")
 def test_gain_and_offset_change_nothing_when_the_floor_scales_with_the_gain() -> None:
     img = np.random.default_rng(3).uniform(0.0, 1.0, (40, 48, 3)).astype(np.float32)
     base = local_contrast(img, sigma_px=2.0, floor=0.01)
@@ -25,6 +30,7 @@ def test_gain_and_offset_change_nothing_when_the_floor_scales_with_the_gain() ->
     assert 0.8 < float(local_contrast(0.05 * img, sigma_px=2.0, floor=1e-4).std()) < 1.05
 
 
+@pytest.mark.usefixtures("backend")
 def test_a_step_edge_is_odd_about_the_step_and_zero_far_from_it() -> None:
     img = np.zeros((16, 64), np.float32)
     img[:, 32:] = 1.0
@@ -45,3 +51,29 @@ def test_bad_settings_are_refused(kwargs: dict, match: str) -> None:
 def test_a_bad_shape_is_refused() -> None:
     with pytest.raises(ValueError, match="image"):
         local_contrast(np.zeros((2, 3, 4, 5), np.float32))
+
+
+def test_the_taps_are_opencvs_gaussian() -> None:
+    for sigma in (0.3, 1.5, 3.0):
+        g = gaussian_taps(sigma)
+        assert len(g) % 2 == 1 and abs(float(g.sum()) - 1.0) < 1e-6
+        img = np.random.default_rng(1).uniform(0.0, 1.0, (30, 40)).astype(np.float32)
+        np.testing.assert_allclose(cv2.sepFilter2D(img, -1, g, g, borderType=cv2.BORDER_REFLECT_101),
+                                   cv2.GaussianBlur(img, (0, 0), sigma), atol=1e-6)
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled kernels were not built")
+@pytest.mark.parametrize("shape, sigma", [((64, 80, 3), 3.0), ((37, 45, 3), 1.5), ((7, 5, 3), 3.0), ((1, 9, 3), 1.5),
+                                          ((1, 1, 3), 3.0), ((40, 30), 2.0), ((33, 17, 3), 0.7), ((20, 20, 3), 0.3)])
+def test_the_compiled_kernel_gives_opencvs_numbers_on_any_number_of_threads(shape: tuple, sigma: float) -> None:
+    rng = np.random.default_rng(len(shape) * 100 + shape[0])
+    img = rng.uniform(-1.0, 3.0, shape).astype(np.float32)
+    img[: shape[0] // 3] = 0.25  # a flat band: there the floor alone divides
+    out = local_contrast(img, sigma)
+    with native.using(False):
+        reference = local_contrast(img, sigma)
+    assert out.shape == reference.shape and out.dtype == np.float32
+    # float32 sums in another order, divided by the floor (x50) where the image is flat
+    np.testing.assert_allclose(out, reference, atol=5e-5)
+    for threads in (2, 3, None, 64):  # bands of rows: each output pixel's sums are the same
+        assert np.array_equal(local_contrast(img, sigma, threads=threads), out)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvdepth_cli import native
+from mvdepth_cli import cost_volume, native
 from mvdepth_cli.cost_volume import authors_sampling, cost_volume_fast, cost_volume_torch, normalize_image
 from mvdepth_cli.geometry import inverse_depth_planes, plane_homographies, pose_from_tq, relative_pose
 
@@ -211,3 +211,18 @@ def test_opencv_warps_give_the_same_volume_whatever_runs_beside_them() -> None:
         cv2.setNumThreads(before)
     for volume in (alone, *volumes.values()):
         np.testing.assert_array_equal(volume, reference)
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled kernels were not built")
+@pytest.mark.parametrize("shape", [(1, 1, 3), (3, 7, 3), (40, 56, 3)])
+def test_padded_images_are_the_same_copies_from_the_kernel(shape: tuple[int, int, int]) -> None:
+    rng = np.random.default_rng(shape[1])
+    ref, *meas = [rng.uniform(-2.0, 2.0, shape).astype(np.float32) for _ in range(3)]
+    ref4, padded = cost_volume.padded_images(ref, meas)
+    with native.using(False):
+        ref4_np, padded_np = cost_volume.padded_images(ref, meas)
+    h, w = shape[:2]
+    assert ref4.shape == (h, w, 4) and all(m.shape == (h + 3, w + 3, 4) for m in padded)
+    assert np.array_equal(ref4, ref4_np) and all(np.array_equal(a, b) for a, b in zip(padded, padded_np))
+    assert not padded[0][0].any() and not padded[0][:, 0].any() and not padded[0][h + 1:].any()
+    np.testing.assert_array_equal(padded[1][1:h + 1, 1:w + 1, :3], meas[1])
