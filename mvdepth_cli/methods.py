@@ -82,8 +82,8 @@ def matched_images(imgs_hw3: list[np.ndarray], cost: str) -> list[np.ndarray]:
         return imgs_hw3
     from . import contrast  # noqa: PLC0415
 
-    # one thread each: on two cores, right after the network, two measured 2x slower in `predict`
-    # (4.9 against 2.6 ms for three 320x256 images, benchmarks/kernel_ab.py's parts), though faster alone
+    # one thread each: two were slower inside `predict` (three 320x256 images 4.9 against 2.6 ms a
+    # call, interleaved, on the 2-core Zen 5 EPYC, 2026-12-21), though faster alone
     return [contrast.local_contrast(img) for img in imgs_hw3]
 
 
