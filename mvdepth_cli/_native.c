@@ -378,6 +378,56 @@ AVX2 static void sample_row_avx2(const float *img, const int *offset, const floa
         acc[x] += _mm_cvtss_f32(d);
     }
 }
+
+/* Whether the cost volumes sample with AVX-512: where the CPU has it, unless MVDEPTH_NATIVE_AVX512=0
+ * (the AVX2 path then, the same numbers: a switch for comparing them). */
+static int avx512_sampling(void) {
+    const char *env = getenv("MVDEPTH_NATIVE_AVX512");
+    if (env != NULL && env[0] == '0') return 0;
+    return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl");
+}
+
+/* `sample_row_avx2` with AVX-512, four samples at a time, the same arithmetic lane by lane (so the
+ * same numbers): two samples' tap pairs share a 512-bit register for the lerp between the rows, the
+ * four samples' left and right taps are gathered by two permutes for the lerp between the columns,
+ * and each sample's channel sum is formed as _mm_hadd_ps forms it ((c0 + c1) + (c2 + c3)). */
+#define AVX512 __attribute__((target("avx512f,avx512dq,avx512vl,avx2,fma")))
+AVX512 static void sample_row_avx512(const float *img, const int *offset, const float *frac_u, const float *frac_v,
+                                     const float *rrow, float *acc, int w, int row_floats) {
+    const __m512i by_pair = _mm512_setr_epi32(0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1);
+    const __m512i by_pair_hi = _mm512_setr_epi32(2, 2, 2, 2, 2, 2, 2, 2, 3, 3, 3, 3, 3, 3, 3, 3);
+    const __m512i by_sample = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
+    const __m512i lefts = _mm512_setr_epi32(0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27);
+    const __m512i rights = _mm512_setr_epi32(4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28, 29, 30, 31);
+    const __m512i swap1 = _mm512_setr_epi32(1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
+    const __m512i swap2 = _mm512_setr_epi32(2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
+    const __m512i firsts = _mm512_setr_epi32(0, 4, 8, 12, 0, 4, 8, 12, 0, 4, 8, 12, 0, 4, 8, 12);
+    const __m512 sign = _mm512_set1_ps(-0.0f);
+    int x = 0;
+    for (; x + 4 <= w; x += 4) {
+        const float *p0 = img + offset[x], *p1 = img + offset[x + 1];
+        const float *p2 = img + offset[x + 2], *p3 = img + offset[x + 3];
+        const __m512 top01 = _mm512_insertf32x8(_mm512_castps256_ps512(_mm256_loadu_ps(p0)), _mm256_loadu_ps(p1), 1);
+        const __m512 bot01 = _mm512_insertf32x8(_mm512_castps256_ps512(_mm256_loadu_ps(p0 + row_floats)),
+                                                _mm256_loadu_ps(p1 + row_floats), 1);
+        const __m512 top23 = _mm512_insertf32x8(_mm512_castps256_ps512(_mm256_loadu_ps(p2)), _mm256_loadu_ps(p3), 1);
+        const __m512 bot23 = _mm512_insertf32x8(_mm512_castps256_ps512(_mm256_loadu_ps(p2 + row_floats)),
+                                                _mm256_loadu_ps(p3 + row_floats), 1);
+        const __m512 fv4 = _mm512_castps128_ps512(_mm_loadu_ps(frac_v + x));
+        const __m512 col01 = _mm512_fmadd_ps(_mm512_permutexvar_ps(by_pair, fv4), _mm512_sub_ps(bot01, top01), top01);
+        const __m512 col23 = _mm512_fmadd_ps(_mm512_permutexvar_ps(by_pair_hi, fv4), _mm512_sub_ps(bot23, top23), top23);
+        const __m512 left = _mm512_permutex2var_ps(col01, lefts, col23);
+        const __m512 right = _mm512_permutex2var_ps(col01, rights, col23);
+        const __m512 fu = _mm512_permutexvar_ps(by_sample, _mm512_castps128_ps512(_mm_loadu_ps(frac_u + x)));
+        const __m512 sample = _mm512_fmadd_ps(fu, _mm512_sub_ps(right, left), left);
+        const __m512 d = _mm512_andnot_ps(sign, _mm512_sub_ps(sample, _mm512_loadu_ps(rrow + 4 * x)));
+        const __m512 pairs = _mm512_add_ps(d, _mm512_permutexvar_ps(swap1, d));         /* c0 + c1, c2 + c3 */
+        const __m512 sums = _mm512_add_ps(pairs, _mm512_permutexvar_ps(swap2, pairs)); /* (c0 + c1) + (c2 + c3) */
+        const __m128 four = _mm512_castps512_ps128(_mm512_permutexvar_ps(firsts, sums));
+        _mm_storeu_ps(acc + x, _mm_add_ps(_mm_loadu_ps(acc + x), four));
+    }
+    if (x < w) sample_row_avx2(img, offset + x, frac_u + x, frac_v + x, rrow + 4 * x, acc + x, w - x, row_floats);
+}
 #endif
 
 /* Where the reference pixels (x, y), x < w, of a row fall in a measurement image (H: 3 x 3,
@@ -419,6 +469,7 @@ HOT static void cost_rows(const float *ref, const float *const *meas, const doub
     const int row_floats = (w + 3) * 4; /* a padded image row */
 #ifdef HAVE_AVX2_PATH
     const int avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+    const int avx512 = avx2 && avx512_sampling();
 #endif
     for (int y = y0; y < y1; y++) {
         const float *rrow = ref + (size_t)y * w * 4;
@@ -428,7 +479,9 @@ HOT static void cost_rows(const float *ref, const float *const *meas, const doub
             for (int m = 0; m < n_meas; m++) {
                 positions(homs + ((size_t)m * n_planes + dd) * 9, y, w, h, row_floats, offset, frac_u, frac_v);
 #ifdef HAVE_AVX2_PATH
-                if (avx2)
+                if (avx512)
+                    sample_row_avx512(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
+                else if (avx2)
                     sample_row_avx2(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
                 else
 #endif
@@ -490,6 +543,7 @@ HOT static void window_cost_rows(const float *ref, const float *const *meas, con
     double *st_x = (double *)(((uintptr_t)(frac_v + 2 * w) + 7) & ~(uintptr_t)7); /* w doubles, aligned */
 #ifdef HAVE_AVX2_PATH
     const int avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+    const int avx512 = avx2 && avx512_sampling();
 #endif
     for (int y = y0; y < y1; y++) {
         const float *rrow = ref + (size_t)y * w * 4;
@@ -502,7 +556,9 @@ HOT static void window_cost_rows(const float *ref, const float *const *meas, con
                 window_positions(base + (size_t)m * 9, delta + (size_t)m * 9, st_x, y, w, h, row_floats, offset,
                                  frac_u, frac_v);
 #ifdef HAVE_AVX2_PATH
-                if (avx2)
+                if (avx512)
+                    sample_row_avx512(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
+                else if (avx2)
                     sample_row_avx2(meas[m], offset, frac_u, frac_v, rrow, acc, w, row_floats);
                 else
 #endif

@@ -226,3 +226,26 @@ def test_padded_images_are_the_same_copies_from_the_kernel(shape: tuple[int, int
     assert np.array_equal(ref4, ref4_np) and all(np.array_equal(a, b) for a, b in zip(padded, padded_np))
     assert not padded[0][0].any() and not padded[0][:, 0].any() and not padded[0][h + 1:].any()
     np.testing.assert_array_equal(padded[1][1:h + 1, 1:w + 1, :3], meas[1])
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled kernels were not built")
+@pytest.mark.parametrize("planes_last", [False, True])
+def test_the_avx512_sampling_gives_the_avx2_numbers(planes_last: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bit for bit (where the CPU has no AVX-512 both runs take the AVX2 path)."""
+    from mvdepth_cli.cost_window import cost_volume_window
+
+    ref, meas, K, world_T_ref, poses = plane_scene(2.0, height=37, width=61)
+    imgs = [normalize_image(im) for im in [ref, *meas]]
+    planes = inverse_depth_planes(64, 0.5, 50.0)
+    homs = [plane_homographies(K, K, relative_pose(world_T_ref, T), planes) for T in poses]
+    lo = np.random.default_rng(5).integers(0, 58, (37, 61)).astype(np.int32)
+    monkeypatch.setenv("MVDEPTH_COST_PATH", "native")
+
+    def both() -> tuple[np.ndarray, np.ndarray]:
+        return (cost_volume_fast(imgs[0], imgs[1:], homs, threads=2, planes_last=planes_last),
+                cost_volume_window(imgs[0], imgs[1:], homs, lo, 6, threads=2))
+
+    fast = both()
+    monkeypatch.setenv("MVDEPTH_NATIVE_AVX512", "0")
+    avx2 = both()
+    assert all(np.array_equal(a, b) for a, b in zip(fast, avx2))
