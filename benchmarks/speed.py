@@ -48,7 +48,7 @@ def parse_args() -> argparse.Namespace:
                     help="also time bf16 where this CPU only emulates it (slow: seconds per frame for the full model)")
     ap.add_argument("--avx2", action="store_true",
                     help="also time the models as on an AVX2-only CPU (a subprocess with ONEDNN_MAX_CPU_ISA=AVX2 "
-                         "ATEN_CPU_CAPABILITY=avx2), in the same run")
+                         "ATEN_CPU_CAPABILITY=avx2 MVDEPTH_NATIVE_AVX512=0), in the same run")
     ap.add_argument("--models-only", action="store_true", help=argparse.SUPPRESS)  # what --avx2's subprocess runs
     args = ap.parse_args()
     args.reps, args.warmup = (3, 1) if args.quick else (20, 3)
@@ -191,14 +191,15 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
 
 def avx2_section(args: argparse.Namespace, res: dict) -> None:
     """The same rows as on an AVX2-only CPU, in the same run (a subprocess with oneDNN capped)."""
-    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+    # the compiled cost volumes' AVX-512 sampling off too; the other compiled kernels pick their path by cpuid
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2", "MVDEPTH_NATIVE_AVX512": "0"}
     cmd = [sys.executable, __file__, "--models-only", "--device", args.device] + (["--quick"] if args.quick else []) \
         + (["--threads", str(args.threads)] if args.threads else [])
     run = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     sub_res = json.loads(run.stdout.strip().splitlines()[-1])
     res["models_avx2"], res["machine_avx2"] = sub_res["models"], sub_res["machine"]
-    print("as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2; the compiled kernels pick their "
-          "path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
+    print("as AVX2-only (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 MVDEPTH_NATIVE_AVX512=0; the other compiled "
+          "kernels pick their path by cpuid): " + "; ".join(f"{r['model']} {r['method']} {r['precision']} {r['fps']:.1f} FPS"
                                            for r in res["models_avx2"]))
 
 
