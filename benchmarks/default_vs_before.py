@@ -14,27 +14,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
-import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
-from mvdepth_cli.model import MVDepthNet
+from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS
 from mvdepth_cli.predictor import Predictor
-from speed_parts import H, K, N_PLANES, W, camera, textured, view  # benchmarks/speed_parts.py, beside this script
-
-
-def cpu_name() -> str:
-    """The CPU's model name (/proc/cpuinfo), or the platform's word for it."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
+from speed_parts import K, benchmark_scene, cpu_name, save_before_model, take_turns  # beside this script
 
 
 def main() -> None:
@@ -47,23 +36,18 @@ def main() -> None:
     if not DEFAULT_WEIGHTS.is_file():
         raise SystemExit(f"{DEFAULT_WEIGHTS}: the shipped weights are not installed")
     torch.manual_seed(0)
-    canvas = textured(3 * H, 3 * W, seed=3)
-    ref_T, meas_T = camera(2), [camera(0), camera(4)]
-    ref, meas = view(canvas, ref_T), [view(canvas, T) for T in meas_T]
+    _, scene = benchmark_scene()
     with tempfile.TemporaryDirectory() as tmp:
-        before_w = save_model(Path(tmp) / "before.safetensors", MVDepthNet(N_PLANES, 0.25),
-                              ModelSettings(width=0.25, net_width_px=160, net_height_px=128))
+        before_w = save_before_model(Path(tmp) / "before.safetensors")
         predictors = {"default": Predictor(None, precision=args.precision, threads=args.threads),
                       "before": Predictor(before_w, precision=args.precision, method="network", threads=args.threads)}
-        rows: dict[str, list[float]] = {name: [] for name in predictors}
-        for _ in range(args.rounds):
-            for name, p in predictors.items():
-                p.predict(ref, meas, K, ref_T, meas_T)  # one untimed frame after the switch
-                for _ in range(4):
-                    t0 = time.perf_counter()
-                    p.predict(ref, meas, K, ref_T, meas_T)
-                    rows[name].append((time.perf_counter() - t0) * 1e3)
-    med = {name: float(np.median(r)) for name, r in rows.items()}
+
+        def frame(p: Predictor) -> dict[str, float]:
+            p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
+            return {}
+
+        rows = take_turns({name: partial(frame, p) for name, p in predictors.items()}, args.rounds)
+    med = {name: float(np.median([r["wall_ms"] for r in timed])) for name, timed in rows.items()}
     res = {"cpu": cpu_name(), "precision": predictors["default"].precision, "threads": args.threads,
            "rounds": args.rounds, "predict_ms": med, "default_over_before": med["default"] / med["before"],
            "default_method": predictors["default"].method}

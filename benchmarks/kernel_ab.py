@@ -20,6 +20,7 @@ import functools
 import importlib.util
 import json
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ import torch
 
 from mvdepth_cli import methods, native, occlusion, refine
 from mvdepth_cli.predictor import Predictor
-from speed_parts import H, K, W, camera, textured, view  # benchmarks/speed_parts.py, beside this script
+from speed_parts import K, benchmark_scene, take_turns  # benchmarks/speed_parts.py, beside this script
 
 PARTS = [(refine, "cost_volume_window"), (refine, "window_sgm_aggregate"), (refine, "select_in_window"),
          (refine, "hybrid_refine_coarse_to_fine"), (methods, "matched_images"), (occlusion, "unseen")]
@@ -71,20 +72,16 @@ def main() -> None:
 
     for module, name in PARTS:
         setattr(module, name, timed(getattr(module, name), name))
-    canvas = textured(3 * H, 3 * W, seed=3)
-    ref_T, meas_T = camera(2), [camera(0), camera(4)]
-    ref, meas = view(canvas, ref_T), [view(canvas, T) for T in meas_T]
+    _, scene = benchmark_scene()
     p = Predictor(None, precision=args.precision, method="hybrid", threads=args.threads)
-    rows: dict[str, list[dict]] = {name: [] for name in builds}
     outs: dict[str, np.ndarray] = {}
-    for _ in range(args.rounds):
-        for name, module in builds.items():
-            native._module, current[0] = module, name
-            p.predict(ref, meas, K, ref_T, meas_T)  # one untimed frame after the switch
-            for _ in range(4):
-                t0 = time.perf_counter()
-                outs[name] = p.predict(ref, meas, K, ref_T, meas_T)
-                rows[name].append(dict(p.last_timings, wall_ms=(time.perf_counter() - t0) * 1e3))
+
+    def frame(name: str) -> dict[str, float]:
+        native._module, current[0] = builds[name], name
+        outs[name] = p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
+        return dict(p.last_timings)
+
+    rows = take_turns({name: partial(frame, name) for name in builds}, args.rounds)
     native._module = builds["new"]
     res: dict[str, Any] = {"rounds": args.rounds, "precision": p.precision, "threads": args.threads, "builds": {}}
     for name, r in rows.items():

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -33,7 +32,8 @@ from mvdepth_cli.model import MVDepthNet
 from mvdepth_cli.methods import HybridTier
 from mvdepth_cli.predictor import DEFAULT_METHOD, HYBRID_RULE, Predictor
 # speed_parts.py and speed_tool.py, beside this script
-from speed_parts import H, N_PLANES, W, bench_model, camera, cost_volume_ms, gemm_gflops, textured, tier_label, view
+from speed_parts import (H, N_PLANES, W, bench_model, benchmark_scene, cost_volume_ms, cpu_name, gemm_gflops,
+                         save_before_model, tier_label)
 from speed_tool import rss_section, sequence_section, sgm_section
 
 
@@ -67,7 +67,7 @@ def machine(args: argparse.Namespace) -> tuple[dict, list[str]]:
     auto_precision, auto_why = resolve_precision("auto", args.device)
     res: dict = {"load_avg_start": list(os.getloadavg()), "quick": args.quick, "reps": args.reps, "warmup": args.warmup,
                  "size_px": [W, H], "n_meas": 2, "n_planes": N_PLANES,
-                 "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                 "machine": {"cpu": cpu_name(), "cores": os.cpu_count(),
                              "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
                              "cv2_threads": cv2.getNumThreads(), "device": args.device,
                              "gpu": torch.cuda.get_device_name() if cuda else None,
@@ -77,11 +77,6 @@ def machine(args: argparse.Namespace) -> tuple[dict, list[str]]:
                              "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                              "native_bf16": native_bf16, "native_bf16_why": bf16_why},
                  "auto_precision": auto_precision, "auto_precision_why": auto_why}
-    try:
-        with open("/proc/cpuinfo") as f:
-            res["machine"]["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
     print(f"mvdepth speed: {res['machine']['cpu']} ({os.cpu_count()} cores), {args.device}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} torch / {cv2.getNumThreads()} cv2 threads, "
           f"load avg {res['load_avg_start'][0]:.2f}"
@@ -135,9 +130,7 @@ def default_weights(tmp: Path, res: dict) -> tuple[Path | None, Path, Path]:
         default_w = save_model(tmp / "default.safetensors", MVDepthNet(N_PLANES, 0.25, 16),
                                ModelSettings(width=0.25, net_width_px=160, net_height_px=128, cost_rank=16))
         res["default_weights"] = "RANDOM width 0.25: the shipped default weights are not installed"
-    # the default model of before this change (unfactored entry layer; speed does not depend on weights)
-    before_w = save_model(tmp / "before.safetensors", MVDepthNet(N_PLANES, 0.25),
-                          ModelSettings(width=0.25, net_width_px=160, net_height_px=128))
+    before_w = save_before_model(tmp / "before.safetensors")
     full_w = save_model(tmp / "full.safetensors", MVDepthNet(N_PLANES, 1.0), ModelSettings(width=1.0))
     return default_w, before_w, full_w
 
@@ -241,9 +234,7 @@ def main() -> None:
     args = parse_args()
     res, precisions = machine(args)
     gemm = gemm_section(args, precisions, res)
-    canvas = textured(3 * H, 3 * W, seed=3)
-    ref_T, meas_T = camera(2), [camera(0), camera(4)]
-    scene = {"ref": view(canvas, ref_T), "meas": [view(canvas, T) for T in meas_T], "ref_T": ref_T, "meas_T": meas_T}
+    canvas, scene = benchmark_scene()
     cost_volume_section(args, scene, res)
     with tempfile.TemporaryDirectory(prefix="mvdepth-speed-") as tmp_dir:
         tmp = Path(tmp_dir)

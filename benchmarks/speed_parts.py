@@ -1,9 +1,11 @@
-"""The pieces of `speed.py`: a synthetic posed scene at 320x256 (a textured plane seen by three
-cameras), timing helpers, and one function per thing timed (GEMM, cost volume, a model through
-`Predictor.predict`, frame-parallel prediction, peak RSS of `mvdepth predict`)."""
+"""The pieces of `speed.py` (and of `kernel_ab.py`, `default_vs_before.py`): a synthetic posed scene
+at 320x256 (a textured plane seen by three cameras), the previous default's network, the CPU's name,
+timing helpers (one after another, or taking turns), and one function per thing timed (GEMM, cost
+volume, a model through `Predictor.predict`, frame-parallel prediction, peak RSS of `mvdepth predict`)."""
 from __future__ import annotations
 
 import argparse
+import platform
 import subprocess
 import sys
 import time
@@ -14,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 
+from mvdepth_cli.checkpoint import ModelSettings, save_model
 from mvdepth_cli.classical import hybrid_statistics
 from mvdepth_cli.cost_volume import cost_volume_fast, cost_volume_torch, normalize_image
 from mvdepth_cli.flops import count_flops
@@ -84,6 +87,47 @@ def camera(k: int) -> np.ndarray:
     """Camera k of a path along x (0.15 m steps) with a slow yaw."""
     half = np.radians(1.0 * k) / 2
     return pose_from_tq([0.15 * k, 0.02 * np.sin(k), 0.0], [0.0, np.sin(half), 0.0, np.cos(half)])
+
+
+def benchmark_scene() -> tuple[np.ndarray, dict]:
+    """The scene every speed figure is timed on: (the canvas, {"ref": camera 2's RGB image, "meas":
+    cameras 0 and 4's, "ref_T", "meas_T": their camera-to-world poses})."""
+    canvas = textured(3 * H, 3 * W, seed=3)
+    ref_T, meas_T = camera(2), [camera(0), camera(4)]
+    return canvas, {"ref": view(canvas, ref_T), "meas": [view(canvas, T) for T in meas_T], "ref_T": ref_T,
+                    "meas_T": meas_T}
+
+
+def save_before_model(path: Path) -> Path:
+    """The default network before the factored entry layer (width 0.25, unfactored, random weights:
+    speed does not depend on them), where the speed targets started, saved at `path`."""
+    return save_model(path, MVDepthNet(N_PLANES, 0.25), ModelSettings(width=0.25, net_width_px=160, net_height_px=128))
+
+
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), or the platform's word for it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def take_turns(frames: dict[str, Callable[[], dict[str, float]]], rounds: int,
+               per_turn: int = 4) -> dict[str, list[dict[str, float]]]:
+    """Each callable (one frame; returns its timings, ms) per_turn times in turn, `rounds` turns each,
+    after one untimed call per turn (the switch): on a host whose speed moves within minutes, rows
+    timed one after the other are not comparable; these are. -> name: every timed frame's timings,
+    with its wall time ("wall_ms")."""
+    rows: dict[str, list[dict[str, float]]] = {name: [] for name in frames}
+    for _ in range(rounds):
+        for name, frame in frames.items():
+            frame()
+            for _ in range(per_turn):
+                t0 = time.perf_counter()
+                timings = frame()
+                rows[name].append(dict(timings, wall_ms=(time.perf_counter() - t0) * 1e3))
+    return rows
 
 
 def write_sequence(folder: Path, canvas: np.ndarray, n_frames: int) -> Path:
