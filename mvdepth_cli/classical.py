@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from . import native
-from .sgm_sweep import aggregate_rows, check_penalties, check_threads, kernel_workers, path_directions, pixel_rows
+from .sgm_sweep import aggregate_rows, check_penalties, check_threads, path_directions, pixel_rows
 
 
 def _check_volume(cost_dhw: np.ndarray, inv_depths_d: np.ndarray | None = None,
@@ -149,7 +149,7 @@ def _select_rows(totals: list[np.ndarray], d: int, inv_depths_d: np.ndarray, thr
         n = totals[0].shape[0]
         position = np.empty(n, np.float64)
         native.run_parallel([partial(kernel, totals[0], totals[-1], position, d, d + 1, first, stop, len(totals) > 1)
-                             for first, stop in native.spans(n, kernel_workers(threads))])
+                             for first, stop in native.spans(n, native.workers(threads))])
         return _label_to_inv_depth(position, inv_depths_d)
     total = totals[0] if len(totals) == 1 else np.add(totals[0], totals[1], out=totals[0])
     total[:, d] = np.inf  # contiguous rows: argmin over them is faster than over the first d columns

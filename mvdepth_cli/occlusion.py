@@ -18,7 +18,6 @@ from functools import lru_cache, partial
 import numpy as np
 
 from . import native
-from .sgm_sweep import kernel_workers
 
 DIRECTIONS = 8  # the paths along which `fill_from_background` looks for seen pixels
 
@@ -76,7 +75,7 @@ def unseen(inv_hw: np.ndarray, inv_depths_d: np.ndarray, homs_list_d33: Sequence
         calls = [partial(kernel, inv, np.ascontiguousarray(homs[0]), np.ascontiguousarray(homs[-1]), float(planes[0]),
                          float(planes[-1]), *inv.shape, int(hm), int(wm), float(tol), out)
                  for homs, (hm, wm), out in zip(stacks, meas_sizes_hw, seen)]
-        if kernel_workers(threads) > 1:
+        if native.workers(threads) > 1:
             native.run_parallel(calls)
         else:
             for call in calls:

@@ -26,7 +26,7 @@ import numpy as np
 from . import native
 from .classical import _label_to_inv_depth, _refined_position
 from .geometry import plane_step_px
-from .sgm_sweep import check_penalties, check_threads, kernel_workers, path_directions, raster_passes
+from .sgm_sweep import check_penalties, check_threads, path_directions, raster_passes
 from .cost_window import cost_volume_window
 
 
@@ -154,7 +154,7 @@ def window_sgm_aggregate(cost_hwk: np.ndarray, lo_hw: np.ndarray, p1: float, p2:
     if kernel is not None:
         totals = raster_passes(directions, cost_hwk, lambda total, backward, mask, accumulate: kernel(
             cost_hwk, lo_hw, total, h, w, k, float(p1), float(p2), backward, mask, accumulate),
-            min(kernel_workers(threads), 2))
+            min(native.workers(threads), 2))
         for other in totals[1:]:
             np.add(totals[0], other, out=totals[0])
         return totals[0]
@@ -193,7 +193,7 @@ def select_in_window(total_hwk: np.ndarray, lo_hw: np.ndarray, inv_depths_d: np.
         lo32 = np.ascontiguousarray(lo_hw, dtype=np.int32)
         position = np.empty(h * w, np.float64)
         native.run_parallel([partial(kernel, total, cost, lo32, position, k, d, p0, p1)
-                             for p0, p1 in native.spans(h * w, kernel_workers(threads))])
+                             for p0, p1 in native.spans(h * w, native.workers(threads))])
         keep = position < 0
         out = _label_to_inv_depth(np.where(keep, 0.0, position), inv_depths_d)
         return _banded(np.where(keep, prior, out), prior, band).reshape(h, w)

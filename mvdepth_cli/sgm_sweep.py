@@ -38,7 +38,7 @@ def pixel_rows(cost_dhw: np.ndarray, threads: int | None, spreads: bool) -> tupl
     rows_pe = np.empty((h * w, d + 1), np.float32)
     spreads_p = np.empty(h * w if spreads else 1, np.float32)
     native.run_parallel([partial(kernel, cost_dhw, rows_pe, spreads_p, d, h, w, d + 1, y0, y1, spreads)
-                         for y0, y1 in native.spans(h, kernel_workers(threads))])
+                         for y0, y1 in native.spans(h, native.workers(threads))])
     return rows_pe, (spreads_p if spreads else None)
 
 
@@ -54,7 +54,7 @@ def aggregate_rows(cost_pe: np.ndarray, h: int, w: int, p1: float, p2: float,
             return [_sweep(torch.from_numpy(cost_pe), h, w, p1, p2, directions).numpy()]
     d = cost_pe.shape[1] - 1
     return raster_passes(directions, cost_pe, lambda total, backward, mask, accumulate: kernel(
-        cost_pe, total, h, w, d, d + 1, p1, p2, backward, mask, accumulate), min(kernel_workers(threads), 2))
+        cost_pe, total, h, w, d, d + 1, p1, p2, backward, mask, accumulate), min(native.workers(threads), 2))
 
 
 def _pixel_rows(cost_dhw: np.ndarray) -> np.ndarray:
@@ -197,11 +197,6 @@ def raster_passes(directions: Sequence[tuple[int, int]], like: np.ndarray, run_p
         for call in calls:
             call()
     return totals
-
-
-def kernel_workers(threads: int | None) -> int:
-    """Threads for the compiled kernels: `threads`, or (None) this machine's cores (at most 8)."""
-    return native.workers(threads)
 
 
 def path_directions(paths: int, directions: Sequence[tuple[int, int]] | None) -> Sequence[tuple[int, int]]:
