@@ -1432,13 +1432,11 @@ INLINE f16v load16(const float *p) {
     memcpy(&v, p, sizeof v);
     return v;
 }
+#else
+#define INLINE static inline
 #endif
 
-#if defined(__GNUC__)
 INLINE void taps_sum(const float *const *in, const float *g, int taps, float *restrict out, int n) {
-#else
-static inline void taps_sum(const float *const *in, const float *g, int taps, float *restrict out, int n) {
-#endif
     int i = 0;
 #if defined(__GNUC__)
     for (; i + 64 <= n; i += 64) {
@@ -1506,30 +1504,32 @@ HOT static int local_contrast(const float *img, float *out, int h, int w, int c,
     const int e0 = y0 - r > 0 ? y0 - r : 0, e1 = y1 + r < h ? y1 + r : h; /* rows whose centred values are needed */
     const int a0 = e0 - r > 0 ? e0 - r : 0, a1 = e1 + r < h ? e1 + r : h; /* rows their means reach */
     const size_t na = (size_t)(a1 - a0) * n, ne = (size_t)(e1 - e0) * n;
-    float *rows = scratch(0, (na + ne + (size_t)(w + 2 * r) * c) * sizeof(float));
+    /* rows_blurred: the row pass of the image's rows a0.., then of the squares' rows e0..; centred:
+     * rows e0..; squares: rows e0.., then the local variance of rows y0.. */
+    float *rows_blurred = scratch(0, (na + (size_t)(w + 2 * r) * c) * sizeof(float));
     float *centred = scratch(1, 2 * ne * sizeof(float));
     const float **taps = malloc(sizeof(float *) * (size_t)(2 * r + 1));
-    if (!rows || !centred || !taps) {
+    if (!rows_blurred || !centred || !taps) {
         free(taps);
         return -1;
     }
-    float *squares = rows + na, *pad = squares + ne, *var = centred + ne;
-    blur_rows(img, rows, a0, a1, w, c, g, r, pad, taps);
-    blur_cols(rows, a0, centred, e0, e1, h, w, c, g, r, taps); /* the local means */
+    float *pad = rows_blurred + na, *squares = centred + ne;
+    blur_rows(img, rows_blurred, a0, a1, w, c, g, r, pad, taps);
+    blur_cols(rows_blurred, a0, centred, e0, e1, h, w, c, g, r, taps); /* the local means */
     const float *img_e = img + (size_t)e0 * n;
     for (size_t i = 0; i < ne; i++) {
         const float d = img_e[i] - centred[i];
         centred[i] = d;
-        var[i] = d * d;
+        squares[i] = d * d;
     }
-    blur_rows(var, squares, 0, e1 - e0, w, c, g, r, pad, taps); /* var's rows are e0.., squares' too */
-    blur_cols(squares, e0, var, y0, y1, h, w, c, g, r, taps);
+    blur_rows(squares, rows_blurred, 0, e1 - e0, w, c, g, r, pad, taps);
+    blur_cols(rows_blurred, e0, squares, y0, y1, h, w, c, g, r, taps); /* the local variance */
     free(taps);
     const size_t no = (size_t)(y1 - y0) * n;
     const float *cen_o = centred + (size_t)(y0 - e0) * n;
     float *out_o = out + (size_t)y0 * n;
     for (size_t i = 0; i < no; i++) {
-        const float v = var[i] > 0.0f ? var[i] : 0.0f;
+        const float v = squares[i] > 0.0f ? squares[i] : 0.0f;
         out_o[i] = cen_o[i] / (sqrtf(v) + floor_);
     }
     return 0;
