@@ -10,9 +10,9 @@ ordinary one (sensor noise, blur, vignetting, exposure changes as in training) a
 Rows: every method over the same cost volume (`--method network` with its own shipped weights,
 "prior": the network alone with the hybrid's weights, the hybrid, planesweep, SGM; the network in
 fp32, `--methods network-bf16,hybrid-bf16` for bf16; `sgm-contrast`: SGM over the volume of
-contrast-normalised images, the hybrid's cost), the authors' checkpoint if --authors is given, and the per-frame median-depth oracle for orientation. Columns: the paper's
-metrics, the usual ones, and C.P. away from depth edges (more than 3 px from a ground-truth
-inverse-depth step of over 5 %).
+contrast-normalised images, the hybrid's cost), the authors' checkpoint if --authors is given, and
+the per-frame median-depth oracle for orientation. Columns: the paper's metrics, the usual ones,
+and C.P. away from depth edges (more than 3 px from a ground-truth inverse-depth step of over 5 %).
 The real data is for measuring only: never train or tune on it.
 
     python benchmarks/accuracy.py [--data ../shared/data] [--weights W] [--authors opensource_model.pth.tar]

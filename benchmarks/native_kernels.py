@@ -3,8 +3,9 @@
 it, on the same inputs in the same run: median ms of both and the ratio (numpy / compiled; above 1:
 the C pays). Per frame of `sequence` / `predict` at the output resolution: inverse depth to depth,
 uint16 depth codes, the metric sums; the SGM and hybrid-refinement paths at 320x256 (sweep,
-rows, selection); and the hybrid's image preparation at 320x256 (local contrast, padded images). `speed.py` prints the same table. (The preview's percentile range and palette
-levels had kernels too; measured 0.9-1.1x and 1.2-1.6x here, they were removed in #16.)
+rows, selection); and the hybrid's image preparation at 320x256 (local contrast, padded images).
+`speed.py` prints the same table. (The preview's percentile range and palette levels had kernels
+too; measured 0.9-1.1x and 1.2-1.6x here, they were removed in #16.)
 
     python benchmarks/native_kernels.py [--size 640x480] [--reps 50] [--json FILE]
 """
