@@ -65,6 +65,14 @@ def test_depth_range_and_valid_share(samples: list[SyntheticSample]) -> None:
     assert np.mean([(1.0 <= m <= 4.5) for m in medians]) > 0.6  # skewed to handheld indoor depths
 
 
+@pytest.mark.parametrize("seed", [263, 411, 2094])  # a room, two open scenes with a building over the origin
+def test_a_reference_view_always_has_ground_truth(seed: int) -> None:
+    # these seeds' first 24 reference poses all failed, and the old fallback looked into a surface
+    # closer than 0.5 m (no valid depth at all); further draws now find a view
+    s = SceneGenerator(height=H, width=W).sample(seed)
+    assert (s.depth_m > 0).mean() >= 0.3
+
+
 def test_supersampling_keeps_depth_at_pixel_centres_and_colours_close() -> None:
     one = SceneGenerator(height=24, width=32, n_meas=(1, 1), supersample=1).sample(5)
     two = SceneGenerator(height=24, width=32, n_meas=(1, 1), supersample=2).sample(5)

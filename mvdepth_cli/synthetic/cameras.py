@@ -66,40 +66,60 @@ def _eye_ok(scene: Scene, eye_3: np.ndarray, margin: float) -> bool:
     return not scene.inside_object(eye_3, margin)
 
 
-def reference_pose(rng: np.random.Generator, scene: Scene, probe: Probe, tries: int = 24) -> tuple[np.ndarray, float]:
-    """A reference pose looking at structure, mostly 1-4 m away; returns (world_T_ref, median depth m)."""
+def _draw_view(rng: np.random.Generator, scene: Scene, probe: Probe,
+               spread_m: float) -> tuple[float, np.ndarray, float] | None:
+    """One random reference pose -> (badness, world_T_ref, median depth m), or None where its eye is
+    inside an object, its target too near or under 30 % of its probe has valid depth. Open scenes'
+    eyes are N(0, spread_m) from the origin."""
+    if scene.room_lo_3 is not None:
+        lo, hi = scene.room_lo_3 + 0.35, scene.room_hi_3 - 0.35
+        eye = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]), rng.uniform(0.5, min(2.0, hi[2]))])
+    else:
+        eye = np.array([rng.normal(0, spread_m), rng.normal(0, spread_m), rng.uniform(0.8, 2.2)])
+    if not _eye_ok(scene, eye, 0.25):
+        return None
+    target = scene.targets[int(rng.integers(len(scene.targets)))] + rng.normal(0, 0.3, 3)
+    if np.linalg.norm(target - eye) < 0.7:
+        return None
+    pose = look_at(eye, target, rng.normal(0, np.radians(5)))
+    depth = probe(pose)
+    valid = depth > 0
+    if valid.mean() < 0.3:
+        return None
+    near = (depth[valid] < 0.7).mean()
+    med = float(np.median(depth[valid]))
+    # Prefer typical handheld views: few very near pixels, median depth 1-4 m (rooms).
+    bad = near * 5 + max(0.0, 1.0 - med) + (max(0.0, med - 4.0) * 0.3 if scene.room_lo_3 is not None else 0.0)
+    return bad, pose, med
+
+
+def reference_pose(rng: np.random.Generator, scene: Scene, probe: Probe, tries: int = 24,
+                   max_tries: int = 400) -> tuple[np.ndarray, float]:
+    """A reference pose looking at structure, mostly 1-4 m away; returns (world_T_ref, median depth m).
+
+    The best of `tries` draws; where none is acceptable, the room's centre looking along +x (the
+    open scene's origin), unless under 30 % of that view has valid depth (0.6 % of seeds: a wall or
+    a building closer than MIN_DEPTH_M): then further draws, up to `max_tries` in all, open scenes'
+    eyes farther from the origin each round (a building can cover every eye near it), the first
+    acceptable one kept. Every seed whose fallback sees enough keeps the sample it always had."""
     best: tuple[float, np.ndarray, float] | None = None
     for _ in range(tries):
-        if scene.room_lo_3 is not None:
-            lo, hi = scene.room_lo_3 + 0.35, scene.room_hi_3 - 0.35
-            eye = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]), rng.uniform(0.5, min(2.0, hi[2]))])
-        else:
-            eye = np.array([rng.normal(0, 1.5), rng.normal(0, 1.5), rng.uniform(0.8, 2.2)])
-        if not _eye_ok(scene, eye, 0.25):
-            continue
-        target = scene.targets[int(rng.integers(len(scene.targets)))] + rng.normal(0, 0.3, 3)
-        if np.linalg.norm(target - eye) < 0.7:
-            continue
-        pose = look_at(eye, target, rng.normal(0, np.radians(5)))
-        depth = probe(pose)
-        valid = depth > 0
-        if valid.mean() < 0.3:
-            continue
-        near = (depth[valid] < 0.7).mean()
-        med = float(np.median(depth[valid]))
-        # Prefer typical handheld views: few very near pixels, median depth 1-4 m (rooms).
-        bad = near * 5 + max(0.0, 1.0 - med) + (max(0.0, med - 4.0) * 0.3 if scene.room_lo_3 is not None else 0.0)
-        if best is None or bad < best[0]:
-            best = (bad, pose, med)
-        if bad < 0.05:
+        view = _draw_view(rng, scene, probe, 1.5)
+        if view is not None and (best is None or view[0] < best[0]):
+            best = view
+        if best is not None and best[0] < 0.05:
             break
-    if best is None:  # fall back: room centre looking along +x, or open scene origin
-        eye = (scene.room_lo_3 + scene.room_hi_3) / 2 if scene.room_lo_3 is not None else np.array([0.0, 0.0, 1.5])
-        pose = look_at(eye, eye + np.array([1.0, 0.0, 0.0]))
-        depth = probe(pose)
-        med = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 3.0
-        return pose, med
-    return best[1], best[2]
+    if best is not None:
+        return best[1], best[2]
+    eye = (scene.room_lo_3 + scene.room_hi_3) / 2 if scene.room_lo_3 is not None else np.array([0.0, 0.0, 1.5])
+    pose = look_at(eye, eye + np.array([1.0, 0.0, 0.0]))
+    depth = probe(pose)
+    if (depth > 0).mean() < 0.3:
+        for i in range(tries, max_tries):
+            if (view := _draw_view(rng, scene, probe, 1.5 * (1 + i // tries))) is not None:
+                return view[1], view[2]
+    med = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 3.0
+    return pose, med
 
 
 def measurement_poses(
