@@ -62,8 +62,9 @@ def frame_kernels(width: int, height: int) -> dict[str, Callable[[], object]]:
 
 
 def sgm_kernels(width: int = 320, height: int = 256, n_planes: int = 64) -> dict[str, Callable[[], object]]:
-    """The SGM (pixel_rows, sgm_pass, select_minimum) and the hybrid's window SGM and selection
-    (window_sgm_pass, window_select) on one thread, as a frame worker runs them."""
+    """The SGM (pixel_rows, sgm_pass, select_minimum) and the hybrid's windows, window SGM and
+    selection (window_planes, window_sgm_pass, window_select_inv) on one thread, as a frame worker
+    runs them."""
     rng = np.random.default_rng(1)
     cost = (3 * rng.random((n_planes, height, width))).astype(np.float32)
     inv_depths = inverse_depth_planes(n_planes)
@@ -73,11 +74,13 @@ def sgm_kernels(width: int = 320, height: int = 256, n_planes: int = 64) -> dict
     total = window_sgm_aggregate(window, lo, 0.2, 0.8, threads=1)
     lo3 = window_planes(prior, inv_depths, 3)
     window3 = np.ascontiguousarray(window[..., :7])
+    varied = rng.uniform(inv_depths.min(), inv_depths.max(), (height, width)).astype(np.float32)
     return {
+        "window_planes (+-3 planes, a random prior)": lambda: window_planes(varied, inv_depths, 3),
         "sgm (pixel_rows + sgm_pass + select_minimum)": lambda: sgm_inverse_depth(cost, inv_depths, threads=1),
         "window_sgm_pass (+-7 planes)": lambda: window_sgm_aggregate(window, lo, 0.2, 0.8, threads=1),
         "window_sgm_pass (+-3 planes)": lambda: window_sgm_aggregate(window3, lo3, 0.2, 0.8, threads=1),
-        "window_select (+-7 planes)": lambda: select_in_window(total, lo, inv_depths, prior, window, 0.5, threads=1),
+        "window_select_inv (+-7 planes)": lambda: select_in_window(total, lo, inv_depths, prior, window, 0.5, threads=1),
     }
 
 

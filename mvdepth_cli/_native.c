@@ -571,44 +571,85 @@ HOT static void window_cost_rows(const float *ref, const float *const *meas, con
     }
 }
 
-/* `refine.select_in_window` on rows p0..p1-1 of the windowed total (P, k): the fractional plane
- * position of each pixel's minimum (parabola-refined as `select_minimum`), or -1 where the prior is
- * to be kept (minimum on the window's edge, not the plane range's, or a flat window of the total
- * or of the pixel's own costs, cost (P, k)). */
-HOT static void window_select(const float *total, const float *cost, const int *lo, double *pos, int k, int d,
-                              size_t p0, size_t p1) {
+/* One pixel's window of totals t (k) and own costs c (k) from label l of d: the fractional label of
+ * its minimum (parabola-refined as `classical._refined_position`), or -1 where the prior is to be
+ * kept (minimum on the window's edge, not the label range's, or a flat window of the total or of
+ * the pixel's own costs). */
+static inline double window_select_one(const float *t, const float *c, int l, int k, int d) {
+    int informed = 0;
+    for (int j = 1; j < k; j++) informed |= c[j] != c[0];
+    if (!informed) return -1.0;
+    int best = 0;
+    float lowest = t[0], highest = t[0];
+    for (int j = 1; j < k; j++) {
+        if (t[j] < lowest) {
+            lowest = t[j];
+            best = j;
+        }
+        highest = t[j] > highest ? t[j] : highest;
+    }
+    if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) return -1.0;
+    double offset = 0.0;
+    if (best > 0 && best < k - 1) {
+        const double c_lo = t[best - 1], c_mid = t[best], c_hi = t[best + 1];
+        const double curvature = c_lo - 2.0 * c_mid + c_hi;
+        if (curvature > 0) {
+            offset = (c_lo - c_hi) / (2.0 * curvature);
+            offset = offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
+        }
+    }
+    return l + best + offset;
+}
+
+/* `refine.select_in_window` on pixels p0..p1-1 of the windowed totals (P, k) and the pixels' own
+ * costs (P, k): each window's refined minimum (`window_select_one`) as inverse depth (float32, 1/m),
+ * linear between the labels' inverse depths inv (d,) as `classical._label_to_inv_depth`; the
+ * prior (P,) where the window says nothing. */
+HOT static void window_select_inv(const float *total, const float *cost, const int *lo, const double *inv,
+                                  const float *prior, float *out, int k, int d, size_t p0, size_t p1) {
     for (size_t p = p0; p < p1; p++) {
-        const float *t = total + p * k, *c = cost + p * k;
-        int informed = 0;
-        for (int j = 1; j < k; j++) informed |= c[j] != c[0];
-        if (!informed) {
-            pos[p] = -1.0;
-            continue;
+        const double position = window_select_one(total + p * k, cost + p * k, lo[p], k, d);
+        if (position < 0) {
+            out[p] = prior[p];
+        } else if (d == 1) {
+            out[p] = (float)inv[0];
+        } else {
+            int lower = (int)position;
+            lower = lower < d - 2 ? lower : d - 2;
+            const double frac = position - lower;
+            out[p] = (float)(inv[lower] * (1.0 - frac) + inv[lower + 1] * frac);
         }
-        int best = 0;
-        float lowest = t[0], highest = t[0];
-        for (int j = 1; j < k; j++) {
-            if (t[j] < lowest) {
-                lowest = t[j];
-                best = j;
-            }
-            highest = t[j] > highest ? t[j] : highest;
+    }
+}
+
+/* `refine.window_planes` on pixels p0..p1-1: the first plane of each pixel's window of span + 1
+ * planes around the plane nearest its prior (1/m; non-finite: the far plane's), found as np.interp
+ * and np.rint find it over the ascending inverse depths xp (d,) whose plane numbers are order (d,). */
+HOT static void window_planes_rows(const float *prior, const double *xp, const int *order, int d, int span,
+                                   int *lo, size_t p0, size_t p1) {
+    const int half = span / 2, top = d - 1 - span;
+    /* the search starts where evenly spaced planes would put x (the sweep's are even in inverse
+     * depth): a step or two instead of a binary search's unpredictable branches */
+    const double scale = d > 1 ? (d - 1) / (xp[d - 1] - xp[0]) : 0.0;
+    for (size_t p = p0; p < p1; p++) {
+        double x = prior[p];
+        if (!isfinite(x)) x = xp[0];
+        double position;
+        if (d == 1 || x <= xp[0]) {
+            position = 0.0;
+        } else if (x >= xp[d - 1]) {
+            position = d - 1;
+        } else {
+            double guess = (x - xp[0]) * scale;  /* xp[a] <= x < xp[a + 1] after the steps */
+            int a = guess < 0 ? 0 : (guess > d - 2 ? d - 2 : (int)guess);
+            while (a > 0 && xp[a] > x) a--;
+            while (a < d - 2 && xp[a + 1] <= x) a++;
+            position = x == xp[a] ? (double)a : (1.0 / (xp[a + 1] - xp[a])) * (x - xp[a]) + a;
         }
-        const int l = lo[p];
-        if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) {
-            pos[p] = -1.0;
-            continue;
-        }
-        double offset = 0.0;
-        if (best > 0 && best < k - 1) {
-            const double c_lo = t[best - 1], c_mid = t[best], c_hi = t[best + 1];
-            const double curvature = c_lo - 2.0 * c_mid + c_hi;
-            if (curvature > 0) {
-                offset = (c_lo - c_hi) / (2.0 * curvature);
-                offset = offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
-            }
-        }
-        pos[p] = l + best + offset;
+        int nearest_i = (int)rint(position);
+        nearest_i = nearest_i < 0 ? 0 : (nearest_i > d - 1 ? d - 1 : nearest_i);
+        int first = order[nearest_i] - half;
+        lo[p] = first < 0 ? 0 : (first > top ? top : first);
     }
 }
 
@@ -1222,29 +1263,65 @@ done:
     return result(rc);
 }
 
-static PyObject *py_window_select(PyObject *self, PyObject *args) {
-    Py_buffer total, cost, lo, pos;
+static PyObject *py_window_select_inv(PyObject *self, PyObject *args) {
+    Py_buffer total, cost, lo, inv, prior, out;
     Py_ssize_t p0, p1;
     int k, d;
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*y*w*iinn", &total, &cost, &lo, &pos, &k, &d, &p0, &p1)) return NULL;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*w*iinn", &total, &cost, &lo, &inv, &prior, &out, &k, &d, &p0, &p1))
+        return NULL;
     int rc = 0;
     if (k < 1 || d < k || p0 < 0 || p1 < p0) {
-        PyErr_SetString(PyExc_ValueError, "window_select: bad sizes");
+        PyErr_SetString(PyExc_ValueError, "window_select_inv: bad sizes");
         rc = -2;
     } else if (check_len(&total, (size_t)p1 * k, 4, "total") || check_len(&cost, (size_t)p1 * k, 4, "cost") ||
-               check_len(&lo, (size_t)p1, 4, "lo") ||
-               check_len(&pos, (size_t)p1, 8, "pos")) {
+               check_len(&lo, (size_t)p1, 4, "lo") || check_len(&inv, (size_t)d, 8, "inv") ||
+               check_len(&prior, (size_t)p1, 4, "prior") || check_len(&out, (size_t)p1, 4, "out")) {
         rc = -2;
     } else {
         Py_BEGIN_ALLOW_THREADS
-        window_select(total.buf, cost.buf, lo.buf, pos.buf, k, d, (size_t)p0, (size_t)p1);
+        window_select_inv(total.buf, cost.buf, lo.buf, inv.buf, prior.buf, out.buf, k, d, (size_t)p0, (size_t)p1);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&total);
     PyBuffer_Release(&cost);
     PyBuffer_Release(&lo);
-    PyBuffer_Release(&pos);
+    PyBuffer_Release(&inv);
+    PyBuffer_Release(&prior);
+    PyBuffer_Release(&out);
+    return result(rc);
+}
+
+static PyObject *py_window_planes(PyObject *self, PyObject *args) {
+    Py_buffer prior, xp, order, lo;
+    Py_ssize_t p0, p1;
+    int d, span;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*w*iinn", &prior, &xp, &order, &lo, &d, &span, &p0, &p1)) return NULL;
+    int rc = 0;
+    if (d < 1 || span < 0 || span > d - 1 || p0 < 0 || p1 < p0) {
+        PyErr_SetString(PyExc_ValueError, "window_planes: bad sizes");
+        rc = -2;
+    } else if (check_len(&prior, (size_t)p1, 4, "prior") || check_len(&xp, (size_t)d, 8, "xp") ||
+               check_len(&order, (size_t)d, 4, "order") || check_len(&lo, (size_t)p1, 4, "lo")) {
+        rc = -2;
+    } else {
+        const int *o = order.buf;
+        for (int i = 0; i < d && rc == 0; i++)
+            if (o[i] < 0 || o[i] >= d) {
+                PyErr_SetString(PyExc_ValueError, "window_planes: order out of range");
+                rc = -2;
+            }
+        if (rc == 0) {
+            Py_BEGIN_ALLOW_THREADS
+            window_planes_rows(prior.buf, xp.buf, o, d, span, lo.buf, (size_t)p0, (size_t)p1);
+            Py_END_ALLOW_THREADS
+        }
+    }
+    PyBuffer_Release(&prior);
+    PyBuffer_Release(&xp);
+    PyBuffer_Release(&order);
+    PyBuffer_Release(&lo);
     return result(rc);
 }
 
@@ -1573,8 +1650,11 @@ static PyMethodDef methods[] = {
      "window_sgm_pass(cost, lo, total, h, w, k, p1, p2, backward, mask, accumulate): sgm_pass over per-pixel windows"},
     {"window_cost_rows", py_window_cost_rows, METH_VARARGS,
      "window_cost_rows(ref, padded_meas, base, delta, step, lo, out, d, h, w, k, y0, y1): costs of per-pixel plane windows"},
-    {"window_select", py_window_select, METH_VARARGS,
-     "window_select(total, cost, lo, pos, k, d, p0, p1): refined minimum per pixel window, -1 to keep the prior"},
+    {"window_select_inv", py_window_select_inv, METH_VARARGS,
+     "window_select_inv(total, cost, lo, inv, prior, out, k, d, p0, p1): each window's refined minimum as inverse depth, "
+     "or the prior"},
+    {"window_planes", py_window_planes, METH_VARARGS,
+     "window_planes(prior, xp, order, lo, d, span, p0, p1): first plane of each pixel's window"},
     {"inverse_to_depth", py_inverse_to_depth, METH_VARARGS, "inverse_to_depth(inv, depth, n): float32 1/inv, 0 invalid"},
     {"depth_codes", py_depth_codes, METH_VARARGS, "depth_codes(depth, code, n, scale) -> unfit: uint16 depth codes"},
     {"metric_sums", py_metric_sums, METH_VARARGS,

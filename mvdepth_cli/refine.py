@@ -83,6 +83,13 @@ def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: in
     if int(window) != window or window < 0:
         raise ValueError(f"window must be an integer >= 0, got {window}")
     span = min(2 * int(window), d - 1)
+    kernel = native.kernel("window_planes")
+    if kernel is not None and d > 1:
+        order = np.argsort(inv)
+        prior32 = np.ascontiguousarray(prior_inv_hw, dtype=np.float32)
+        lo = np.empty(prior32.shape, np.int32)
+        kernel(prior32, np.ascontiguousarray(inv[order]), order.astype(np.int32), lo, d, span, 0, lo.size)
+        return lo
     prior = np.asarray(prior_inv_hw, np.float64)
     if d > 1:
         order = np.argsort(inv)  # plane 0 = far: ascending inverse depths, but any order is accepted
@@ -185,18 +192,17 @@ def select_in_window(total_hwk: np.ndarray, lo_hw: np.ndarray, inv_depths_d: np.
     if np.shape(lo_hw) != (h, w) or np.shape(prior_inv_hw) != (h, w):
         raise ValueError(f"first planes {np.shape(lo_hw)} and prior {np.shape(prior_inv_hw)} for a total of shape "
                          f"{total_hwk.shape}")
-    prior = np.asarray(prior_inv_hw, np.float32).reshape(-1)
-    kernel = native.kernel("window_select")
+    prior = np.ascontiguousarray(prior_inv_hw, dtype=np.float32).reshape(-1)
+    kernel = native.kernel("window_select_inv")
     if kernel is not None:
         total = np.ascontiguousarray(total_hwk, dtype=np.float32)
         cost = np.ascontiguousarray(cost_hwk, dtype=np.float32)
         lo32 = np.ascontiguousarray(lo_hw, dtype=np.int32)
-        position = np.empty(h * w, np.float64)
-        native.run_parallel([partial(kernel, total, cost, lo32, position, k, d, p0, p1)
+        inv = np.ascontiguousarray(inv_depths_d, dtype=np.float64)
+        out = np.empty(h * w, np.float32)
+        native.run_parallel([partial(kernel, total, cost, lo32, inv, prior, out, k, d, p0, p1)
                              for p0, p1 in native.spans(h * w, native.workers(threads))])
-        keep = position < 0
-        out = _label_to_inv_depth(np.where(keep, 0.0, position), inv_depths_d)
-        return _banded(np.where(keep, prior, out), prior, band).reshape(h, w)
+        return _banded(out, prior, band).reshape(h, w)
     sub = total_hwk.reshape(h * w, k)
     lo = np.asarray(lo_hw, np.int64).reshape(-1)
     best = np.argmin(sub, 1)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import plane_scene
-from mvdepth_cli import classical, cost_volume, cost_window, geometry, refine
+from mvdepth_cli import classical, cost_volume, cost_window, geometry, native, refine
 
 PLANES = geometry.inverse_depth_planes(64, 0.5, 50.0)
 
@@ -48,12 +48,32 @@ def _path_loop(cost_hwk: np.ndarray, lo_hw: np.ndarray, p1: float, p2: float, dy
     return out
 
 
+@pytest.mark.usefixtures("backend")
 def test_window_planes_centre_the_prior_and_shift_at_the_ends() -> None:
     prior = np.array([[PLANES[30], PLANES[1], PLANES[62], np.nan]], np.float32)
     np.testing.assert_array_equal(refine.window_planes(prior, PLANES, 3), [[27, 0, 57, 0]])
     assert refine.window_planes(prior, PLANES, 40).max() == 0  # wider than the range: every plane
     with pytest.raises(ValueError, match="window"):
         refine.window_planes(prior, PLANES, -1)
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled kernels were not built")
+@pytest.mark.parametrize("window", [0, 3, 15, 40])
+def test_window_planes_and_selection_kernels_equal_numpy(window: int) -> None:
+    rng = np.random.default_rng(window)
+    prior = rng.uniform(PLANES[0] - 0.1, PLANES[-1] + 0.1, (37, 45)).astype(np.float32)
+    prior.flat[:64] = PLANES  # exactly on the planes
+    prior.flat[64:68] = [np.nan, np.inf, -np.inf, (PLANES[10] + PLANES[11]) / 2]
+    for name, inv in {"ascending": PLANES, "shuffled": rng.permutation(PLANES), "one": PLANES[:1]}.items():
+        total = rng.uniform(0, 1, (*prior.shape, min(2 * window + 1, len(inv)))).astype(np.float32)
+        total[0, :3] = 0.5  # flat windows keep the prior
+        runs = []
+        for on in (True, False):
+            with native.using(on):
+                lo = refine.window_planes(prior, inv, window)
+                runs.append((lo, refine.select_in_window(total, lo, inv, np.nan_to_num(prior), threads=2)))
+        for got, want in zip(*runs):
+            np.testing.assert_array_equal(got, want, err_msg=name)
 
 
 @pytest.mark.usefixtures("backend")
@@ -118,6 +138,7 @@ def test_window_sgm_checks_its_inputs() -> None:
         refine.window_sgm_aggregate(np.zeros((3, 4, 5), np.float32), np.zeros((3, 4), np.int32), -1.0, 2.0)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.usefixtures("backend")
 def test_select_in_window_refines_inside_and_keeps_the_prior_on_the_edge() -> None:
     k = 7
