@@ -277,6 +277,18 @@ HOT static void pixel_rows_spreads(const float *planes, float *rows, float *spre
     }
 }
 
+
+/* The vertex of the parabola through costs r[best - 1], r[best], r[best + 1] of n, relative to
+ * best and within +-0.5 (0 at the ends or where the three are not convex), as
+ * `classical._refined_position`. */
+static inline double parabola_offset(const float *r, int best, int n) {
+    if (best <= 0 || best >= n - 1) return 0.0;
+    const double lo = r[best - 1], mid = r[best], hi = r[best + 1];
+    const double curvature = lo - 2.0 * mid + hi;
+    if (!(curvature > 0)) return 0.0;
+    const double offset = (lo - hi) / (2.0 * curvature);
+    return offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
+}
 /* Per pixel p0..p1-1: cheapest label of a (+ b) and its parabola vertex, as in
  * classical._refine_minimum: the first minimum; the vertex offset (c_lo - c_hi) / (2 curvature) in
  * float64, clipped to +-0.5, only for inner labels with curvature > 0. pos[p] = label + offset. */
@@ -293,16 +305,7 @@ HOT static void select_minimum(const float *a, const float *b, double *pos, int 
         int best = 0;
         for (int k = 1; k < d; k++)
             if (r[k] < r[best]) best = k;
-        double offset = 0.0;
-        if (best > 0 && best < d - 1) {
-            const double lo = r[best - 1], mid = r[best], hi = r[best + 1];
-            const double curvature = lo - 2.0 * mid + hi;
-            if (curvature > 0) {
-                offset = (lo - hi) / (2.0 * curvature);
-                offset = offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
-            }
-        }
-        pos[p] = best + offset;
+        pos[p] = best + parabola_offset(r, best, d);
     }
 }
 
@@ -589,16 +592,7 @@ static inline double window_select_one(const float *t, const float *c, int l, in
         highest = t[j] > highest ? t[j] : highest;
     }
     if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) return -1.0;
-    double offset = 0.0;
-    if (best > 0 && best < k - 1) {
-        const double c_lo = t[best - 1], c_mid = t[best], c_hi = t[best + 1];
-        const double curvature = c_lo - 2.0 * c_mid + c_hi;
-        if (curvature > 0) {
-            offset = (c_lo - c_hi) / (2.0 * curvature);
-            offset = offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
-        }
-    }
-    return l + best + offset;
+    return l + best + parabola_offset(t, best, k);
 }
 
 /* `refine.select_in_window` on pixels p0..p1-1 of the windowed totals (P, k) and the pixels' own
