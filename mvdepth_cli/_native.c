@@ -595,25 +595,92 @@ static inline double window_select_one(const float *t, const float *c, int l, in
     return l + best + parabola_offset(t, best, k);
 }
 
-/* `refine.select_in_window` on pixels p0..p1-1 of the windowed totals (P, k) and the pixels' own
- * costs (P, k): each window's refined minimum (`window_select_one`) as inverse depth (float32, 1/m),
- * linear between the labels' inverse depths inv (d,) as `classical._label_to_inv_depth`; the
- * prior (P,) where the window says nothing. */
-HOT static void window_select_inv(const float *total, const float *cost, const int *lo, const double *inv,
-                                  const float *prior, float *out, int k, int d, size_t p0, size_t p1) {
-    for (size_t p = p0; p < p1; p++) {
-        const double position = window_select_one(total + p * k, cost + p * k, lo[p], k, d);
-        if (position < 0) {
-            out[p] = prior[p];
-        } else if (d == 1) {
-            out[p] = (float)inv[0];
-        } else {
-            int lower = (int)position;
-            lower = lower < d - 2 ? lower : d - 2;
-            const double frac = position - lower;
-            out[p] = (float)(inv[lower] * (1.0 - frac) + inv[lower + 1] * frac);
+/* A refined label position (or -1: keep the prior) as inverse depth (1/m), linear between the
+ * labels' inverse depths inv (d,) as `classical._label_to_inv_depth`. */
+static inline float label_inv_depth(double position, const double *inv, int d, float prior) {
+    if (position < 0) return prior;
+    if (d == 1) return (float)inv[0];
+    int lower = (int)position;
+    lower = lower < d - 2 ? lower : d - 2;
+    const double frac = position - lower;
+    return (float)(inv[lower] * (1.0 - frac) + inv[lower + 1] * frac);
+}
+
+#ifdef HAVE_AVX2_PATH
+AVX2 static inline float hmin8(__m256 v) {
+    __m128 m = _mm_min_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    m = _mm_min_ps(m, _mm_movehl_ps(m, m));
+    m = _mm_min_ss(m, _mm_shuffle_ps(m, m, 1));
+    return _mm_cvtss_f32(m);
+}
+
+AVX2 static inline float hmax8(__m256 v) {
+    __m128 m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+    m = _mm_max_ss(m, _mm_shuffle_ps(m, m, 1));
+    return _mm_cvtss_f32(m);
+}
+
+/* `window_select_one` for k <= 32 labels in nv = ceil(k / 8) AVX2 vectors (masked loads, so never
+ * past the window): the same result for finite totals (the first minimum, the maximum, the same
+ * tests). */
+AVX2 __attribute__((always_inline)) static inline double window_select_one_avx2(const float *t, const float *c, int l,
+                                                                              int k, int d, const __m256i *mask,
+                                                                              int nv) {
+    const __m256 c0 = _mm256_set1_ps(c[0]), inf = _mm256_set1_ps(INFINITY), ninf = _mm256_set1_ps(-INFINITY);
+    __m256 lowest_v = inf, highest_v = ninf, tv[4];
+    int informed = 0;
+    for (int i = 0; i < nv; i++) {
+        const __m256 m = _mm256_castsi256_ps(mask[i]);
+        const __m256 cv = _mm256_maskload_ps(c + 8 * i, mask[i]), x = _mm256_maskload_ps(t + 8 * i, mask[i]);
+        informed |= _mm256_movemask_ps(_mm256_and_ps(_mm256_cmp_ps(cv, c0, _CMP_NEQ_UQ), m)) & (i ? 0xff : 0xfe);
+        tv[i] = _mm256_blendv_ps(inf, x, m);
+        lowest_v = _mm256_min_ps(lowest_v, tv[i]);
+        highest_v = _mm256_max_ps(highest_v, _mm256_blendv_ps(ninf, x, m));
+    }
+    if (!informed) return -1.0;
+    const float lowest = hmin8(lowest_v), highest = hmax8(highest_v);
+    const __m256 at_lowest = _mm256_set1_ps(lowest);
+    int best = 0;
+    for (int i = 0; i < nv; i++) {
+        const int hit = _mm256_movemask_ps(_mm256_cmp_ps(tv[i], at_lowest, _CMP_EQ_OQ));
+        if (hit) {
+            best = 8 * i + __builtin_ctz((unsigned)hit);
+            break;
         }
     }
+    if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) return -1.0;
+    return l + best + parabola_offset(t, best, k);
+}
+
+AVX2 static void window_select_inv_avx2(const float *total, const float *cost, const int *lo, const double *inv,
+                                        const float *prior, float *out, int k, int d, size_t p0, size_t p1) {
+    __m256i mask[4];
+    for (int i = 0; i < 4; i++) {
+        int lanes[8];
+        for (int j = 0; j < 8; j++) lanes[j] = 8 * i + j < k ? -1 : 0;
+        mask[i] = _mm256_loadu_si256((const __m256i *)lanes);
+    }
+    const int nv = (k + 7) / 8;
+    for (size_t p = p0; p < p1; p++)
+        out[p] = label_inv_depth(window_select_one_avx2(total + p * k, cost + p * k, lo[p], k, d, mask, nv), inv, d,
+                                 prior[p]);
+}
+#endif
+
+/* `refine.select_in_window` on pixels p0..p1-1 of the windowed totals (P, k) and the pixels' own
+ * costs (P, k): each window's refined minimum (`window_select_one`) as inverse depth (float32, 1/m,
+ * `label_inv_depth`); the prior (P,) where the window says nothing. */
+HOT static void window_select_inv(const float *total, const float *cost, const int *lo, const double *inv,
+                                  const float *prior, float *out, int k, int d, size_t p0, size_t p1) {
+#ifdef HAVE_AVX2_PATH
+    if (k <= 32 && __builtin_cpu_supports("avx2")) {
+        window_select_inv_avx2(total, cost, lo, inv, prior, out, k, d, p0, p1);
+        return;
+    }
+#endif
+    for (size_t p = p0; p < p1; p++)
+        out[p] = label_inv_depth(window_select_one(total + p * k, cost + p * k, lo[p], k, d), inv, d, prior[p]);
 }
 
 /* `refine.window_planes` on pixels p0..p1-1: the first plane of each pixel's window of span + 1
@@ -654,13 +721,6 @@ HOT static void window_planes_rows(const float *prior, const double *xp, const i
  * compiled once per vector count (NV a constant: the vectors stay in registers), a pixel's costs
  * and totals are masked loads and stores (no call to memcpy), and the slots are whole 32-byte lines
  * (pads of kp + 8 labels: the stores are aligned). */
-AVX2 static inline float hmin8(__m256 v) {
-    __m128 m = _mm_min_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-    m = _mm_min_ps(m, _mm_movehl_ps(m, m));
-    m = _mm_min_ss(m, _mm_shuffle_ps(m, m, 1));
-    return _mm_cvtss_f32(m);
-}
-
 AVX2 __attribute__((always_inline)) static inline int window_sgm_body(const float *cost, const int *lo, float *total,
                                                                        int h, int w, int k, float p1, float p2,
                                                                        int backward, unsigned mask, int accumulate,

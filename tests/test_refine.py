@@ -67,6 +67,8 @@ def test_window_planes_and_selection_kernels_equal_numpy(window: int) -> None:
     for name, inv in {"ascending": PLANES, "shuffled": rng.permutation(PLANES), "one": PLANES[:1]}.items():
         total = rng.uniform(0, 1, (*prior.shape, min(2 * window + 1, len(inv)))).astype(np.float32)
         total[0, :3] = 0.5  # flat windows keep the prior
+        if total.shape[-1] >= 5:
+            total[1, :3, [1, 3]] = -1.0  # a tie: the first minimum wins
         runs = []
         for on in (True, False):
             with native.using(on):
