@@ -277,7 +277,6 @@ HOT static void pixel_rows_spreads(const float *planes, float *rows, float *spre
     }
 }
 
-
 /* The vertex of the parabola through costs r[best - 1], r[best], r[best + 1] of n, relative to
  * best and within +-0.5 (0 at the ends or where the three are not convex), as
  * `classical._refined_position`. */
@@ -289,6 +288,7 @@ static inline double parabola_offset(const float *r, int best, int n) {
     const double offset = (lo - hi) / (2.0 * curvature);
     return offset < -0.5 ? -0.5 : (offset > 0.5 ? 0.5 : offset);
 }
+
 /* Per pixel p0..p1-1: cheapest label of a (+ b) and its parabola vertex, as in
  * classical._refine_minimum: the first minimum; the vertex offset (c_lo - c_hi) / (2 curvature) in
  * float64, clipped to +-0.5, only for inner labels with curvature > 0. pos[p] = label + offset. */
@@ -574,6 +574,14 @@ HOT static void window_cost_rows(const float *ref, const float *const *meas, con
     }
 }
 
+/* The verdict on a window of totals t (k) from label l of d whose first minimum is t[best] = lowest
+ * and maximum highest: -1 (keep the prior) where it is flat or the minimum is on the window's edge
+ * (not the label range's), else the minimum's fractional label, parabola-refined. */
+static inline double window_position(const float *t, int best, float lowest, float highest, int l, int k, int d) {
+    if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) return -1.0;
+    return l + best + parabola_offset(t, best, k);
+}
+
 /* One pixel's window of totals t (k) and own costs c (k) from label l of d: the fractional label of
  * its minimum (parabola-refined as `classical._refined_position`), or -1 where the prior is to be
  * kept (minimum on the window's edge, not the label range's, or a flat window of the total or of
@@ -591,8 +599,7 @@ static inline double window_select_one(const float *t, const float *c, int l, in
         }
         highest = t[j] > highest ? t[j] : highest;
     }
-    if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) return -1.0;
-    return l + best + parabola_offset(t, best, k);
+    return window_position(t, best, lowest, highest, l, k, d);
 }
 
 /* A refined label position (or -1: keep the prior) as inverse depth (1/m), linear between the
@@ -649,8 +656,7 @@ AVX2 __attribute__((always_inline)) static inline double window_select_one_avx2(
             break;
         }
     }
-    if (highest == lowest || (best == 0 && l > 0) || (best == k - 1 && l + k - 1 < d - 1)) return -1.0;
-    return l + best + parabola_offset(t, best, k);
+    return window_position(t, best, lowest, highest, l, k, d);
 }
 
 AVX2 static void window_select_inv_avx2(const float *total, const float *cost, const int *lo, const double *inv,

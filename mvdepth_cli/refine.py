@@ -83,16 +83,15 @@ def window_planes(prior_inv_hw: np.ndarray, inv_depths_d: np.ndarray, window: in
     if int(window) != window or window < 0:
         raise ValueError(f"window must be an integer >= 0, got {window}")
     span = min(2 * int(window), d - 1)
+    order = np.argsort(inv)  # plane 0 = far: ascending inverse depths, but any order is accepted
     kernel = native.kernel("window_planes")
     if kernel is not None and d > 1:
-        order = np.argsort(inv)
         prior32 = np.ascontiguousarray(prior_inv_hw, dtype=np.float32)
         lo = np.empty(prior32.shape, np.int32)
         kernel(prior32, np.ascontiguousarray(inv[order]), order.astype(np.int32), lo, d, span, 0, lo.size)
         return lo
     prior = np.asarray(prior_inv_hw, np.float64)
     if d > 1:
-        order = np.argsort(inv)  # plane 0 = far: ascending inverse depths, but any order is accepted
         prior = np.where(np.isfinite(prior), prior, inv[order[0]])
         position = np.interp(prior, inv[order], np.arange(d, dtype=np.float64))
         nearest = order[np.clip(np.rint(position), 0, d - 1).astype(np.intp)]

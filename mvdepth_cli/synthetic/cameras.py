@@ -18,6 +18,7 @@ BASELINE_M = (0.02, 0.5)
 # planes several pixels apart in the images, as stereo rigs and long lenses give
 WIDE_BASELINE_SCALE = 3.0
 MAX_ROT_DEG = 20.0
+MIN_VALID_SHARE = 0.3  # the least share of a reference view's probe with valid depth
 MIN_DEPTH_M, MAX_DEPTH_M = 0.5, 50.0
 
 # probe(world_T_cam) -> depths (m) of a coarse ray grid, 0 where no valid hit
@@ -69,7 +70,7 @@ def _eye_ok(scene: Scene, eye_3: np.ndarray, margin: float) -> bool:
 def _draw_view(rng: np.random.Generator, scene: Scene, probe: Probe,
                spread_m: float) -> tuple[float, np.ndarray, float] | None:
     """One random reference pose -> (badness, world_T_ref, median depth m), or None where its eye is
-    inside an object, its target too near or under 30 % of its probe has valid depth. Open scenes'
+    inside an object, its target too near or under MIN_VALID_SHARE of its probe has valid depth. Open scenes'
     eyes are N(0, spread_m) from the origin."""
     if scene.room_lo_3 is not None:
         lo, hi = scene.room_lo_3 + 0.35, scene.room_hi_3 - 0.35
@@ -84,7 +85,7 @@ def _draw_view(rng: np.random.Generator, scene: Scene, probe: Probe,
     pose = look_at(eye, target, rng.normal(0, np.radians(5)))
     depth = probe(pose)
     valid = depth > 0
-    if valid.mean() < 0.3:
+    if valid.mean() < MIN_VALID_SHARE:
         return None
     near = (depth[valid] < 0.7).mean()
     med = float(np.median(depth[valid]))
@@ -98,7 +99,7 @@ def reference_pose(rng: np.random.Generator, scene: Scene, probe: Probe, tries: 
     """A reference pose looking at structure, mostly 1-4 m away; returns (world_T_ref, median depth m).
 
     The best of `tries` draws; where none is acceptable, the room's centre looking along +x (the
-    open scene's origin), unless under 30 % of that view has valid depth (0.6 % of seeds: a wall or
+    open scene's origin), unless under MIN_VALID_SHARE of that view has valid depth (0.6 % of seeds: a wall or
     a building closer than MIN_DEPTH_M): then further draws, up to `max_tries` in all, open scenes'
     eyes farther from the origin each round (a building can cover every eye near it), the first
     acceptable one kept. Every seed whose fallback sees enough keeps the sample it always had."""
@@ -114,7 +115,7 @@ def reference_pose(rng: np.random.Generator, scene: Scene, probe: Probe, tries: 
     eye = (scene.room_lo_3 + scene.room_hi_3) / 2 if scene.room_lo_3 is not None else np.array([0.0, 0.0, 1.5])
     pose = look_at(eye, eye + np.array([1.0, 0.0, 0.0]))
     depth = probe(pose)
-    if (depth > 0).mean() < 0.3:
+    if (depth > 0).mean() < MIN_VALID_SHARE:
         for i in range(tries, max_tries):
             if (view := _draw_view(rng, scene, probe, 1.5 * (1 + i // tries))) is not None:
                 return view[1], view[2]
