@@ -1556,58 +1556,81 @@ static int reflect101(int p, int n) {
 }
 
 /* out[i] = sum_t g[t] in[t][i] for i < n: the taps' rows in[t] (an image row shifted by t pixels, or
- * the image rows around an output row), with GCC's vectors 64 outputs at a time in four sums held in
- * registers (512-bit or 256-bit ones, as the clone's instructions allow; four, so that the adds'
- * latency overlaps), then 16, then one. */
+ * the image rows around an output row), with GCC's vectors of L floats, 4 L outputs at a time in four
+ * sums held in registers (four, so that the adds' latency overlaps), then L, then one. One variant per
+ * register width, each compiled for its instructions: a vector wider than the target's registers is
+ * kept on the stack (the AVX2 clone of a 512-bit body ran 8x slower than OpenCV on a Zen 3 EPYC).
+ * Every lane does the same multiplies and adds in the same order (no contraction: -std=c11), so all
+ * variants give the same numbers. */
 #if defined(__GNUC__)
-/* only ever inlined, so no vector crosses a call (GCC warns of the ABI at the end of the file) */
+/* only ever inlined or called within one target, so no vector crosses an ABI (GCC warns at the end) */
 #pragma GCC diagnostic ignored "-Wpsabi"
 typedef float f16v __attribute__((vector_size(64)));
-#define INLINE __attribute__((always_inline)) static inline
-INLINE f16v load16(const float *p) {
-    f16v v;
-    memcpy(&v, p, sizeof v);
-    return v;
-}
+typedef float f8v __attribute__((vector_size(32)));
+typedef float f4v __attribute__((vector_size(16)));
+#define TAPS_SUM(NAME, ATTR, VT, L)                                                                     \
+    ATTR static void NAME(const float *const *in, const float *g, int taps, float *restrict out, int n) { \
+        int i = 0;                                                                                      \
+        for (; i + 4 * (L) <= n; i += 4 * (L)) {                                                        \
+            VT a0, a1, a2, a3, v;                                                                       \
+            memcpy(&v, in[0] + i, sizeof v), a0 = g[0] * v;                                             \
+            memcpy(&v, in[0] + i + (L), sizeof v), a1 = g[0] * v;                                       \
+            memcpy(&v, in[0] + i + 2 * (L), sizeof v), a2 = g[0] * v;                                   \
+            memcpy(&v, in[0] + i + 3 * (L), sizeof v), a3 = g[0] * v;                                   \
+            for (int t = 1; t < taps; t++) {                                                            \
+                const float *row = in[t] + i;                                                           \
+                memcpy(&v, row, sizeof v), a0 += g[t] * v;                                              \
+                memcpy(&v, row + (L), sizeof v), a1 += g[t] * v;                                        \
+                memcpy(&v, row + 2 * (L), sizeof v), a2 += g[t] * v;                                    \
+                memcpy(&v, row + 3 * (L), sizeof v), a3 += g[t] * v;                                    \
+            }                                                                                           \
+            memcpy(out + i, &a0, sizeof a0);                                                            \
+            memcpy(out + i + (L), &a1, sizeof a1);                                                      \
+            memcpy(out + i + 2 * (L), &a2, sizeof a2);                                                  \
+            memcpy(out + i + 3 * (L), &a3, sizeof a3);                                                  \
+        }                                                                                               \
+        for (; i + (L) <= n; i += (L)) {                                                                \
+            VT acc, v;                                                                                  \
+            memcpy(&v, in[0] + i, sizeof v), acc = g[0] * v;                                            \
+            for (int t = 1; t < taps; t++) memcpy(&v, in[t] + i, sizeof v), acc += g[t] * v;            \
+            memcpy(out + i, &acc, sizeof acc);                                                          \
+        }                                                                                               \
+        for (; i < n; i++) {                                                                            \
+            float acc = g[0] * in[0][i];                                                                \
+            for (int t = 1; t < taps; t++) acc += g[t] * in[t][i];                                      \
+            out[i] = acc;                                                                               \
+        }                                                                                               \
+    }
+TAPS_SUM(taps_sum_128, , f4v, 4)
+#if defined(HAVE_AVX2_PATH)
+TAPS_SUM(taps_sum_256, AVX2, f8v, 8)
+TAPS_SUM(taps_sum_512, AVX512, f16v, 16)
+#endif
 #else
-#define INLINE static inline
-#endif
-
-INLINE void taps_sum(const float *const *in, const float *g, int taps, float *restrict out, int n) {
-    int i = 0;
-#if defined(__GNUC__)
-    for (; i + 64 <= n; i += 64) {
-        f16v a0 = g[0] * load16(in[0] + i), a1 = g[0] * load16(in[0] + i + 16);
-        f16v a2 = g[0] * load16(in[0] + i + 32), a3 = g[0] * load16(in[0] + i + 48);
-        for (int t = 1; t < taps; t++) {
-            const float *row = in[t] + i;
-            a0 += g[t] * load16(row);
-            a1 += g[t] * load16(row + 16);
-            a2 += g[t] * load16(row + 32);
-            a3 += g[t] * load16(row + 48);
-        }
-        memcpy(out + i, &a0, sizeof a0);
-        memcpy(out + i + 16, &a1, sizeof a1);
-        memcpy(out + i + 32, &a2, sizeof a2);
-        memcpy(out + i + 48, &a3, sizeof a3);
-    }
-    for (; i + 16 <= n; i += 16) {
-        f16v acc = g[0] * load16(in[0] + i);
-        for (int t = 1; t < taps; t++) acc += g[t] * load16(in[t] + i);
-        memcpy(out + i, &acc, sizeof acc);
-    }
-#endif
-    for (; i < n; i++) {
+static void taps_sum_128(const float *const *in, const float *g, int taps, float *restrict out, int n) {
+    for (int i = 0; i < n; i++) {
         float acc = g[0] * in[0][i];
         for (int t = 1; t < taps; t++) acc += g[t] * in[t][i];
         out[i] = acc;
     }
 }
+#endif
+
+typedef void (*taps_sum_fn)(const float *const *, const float *, int, float *restrict, int);
+
+/* The widest `taps_sum` this CPU runs (AVX-512 unless MVDEPTH_NATIVE_AVX512=0, as the cost volumes). */
+static taps_sum_fn taps_sum_for_cpu(void) {
+#if defined(HAVE_AVX2_PATH)
+    if (avx512_sampling()) return taps_sum_512;
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return taps_sum_256;
+#endif
+    return taps_sum_128;
+}
 
 /* Rows a0..a1-1 of src filtered along the rows into dst (row a0 first); pad: (w + 2 r) c floats,
  * rows: 2 r + 1 pointers. */
-HOT static void blur_rows(const float *src, float *dst, int a0, int a1, int w, int c, const float *g, int r, float *pad,
-                          const float **rows) {
+static void blur_rows(const float *src, float *dst, int a0, int a1, int w, int c, const float *g, int r, float *pad,
+                      const float **rows, taps_sum_fn taps_sum) {
     const int n = w * c, taps = 2 * r + 1;
     for (int t = 0; t < taps; t++) rows[t] = pad + (size_t)t * c;
     for (int y = a0; y < a1; y++) {
@@ -1623,8 +1646,8 @@ HOT static void blur_rows(const float *src, float *dst, int a0, int a1, int w, i
 
 /* Rows o0..o1-1 of an image of h rows filtered along the columns into dst (row o0 first), from src
  * holding its rows s0.. (every row the taps reach, mirrored); rows: 2 r + 1 pointers. */
-HOT static void blur_cols(const float *src, int s0, float *dst, int o0, int o1, int h, int w, int c, const float *g,
-                          int r, const float **rows) {
+static void blur_cols(const float *src, int s0, float *dst, int o0, int o1, int h, int w, int c, const float *g,
+                      int r, const float **rows, taps_sum_fn taps_sum) {
     const int n = w * c, taps = 2 * r + 1;
     for (int y = o0; y < o1; y++) {
         for (int t = 0; t < taps; t++) rows[t] = src + (size_t)(reflect101(y - r + t, h) - s0) * n;
@@ -1651,16 +1674,17 @@ HOT static int local_contrast(const float *img, float *out, int h, int w, int c,
         return -1;
     }
     float *pad = rows_blurred + na, *squares = centred + ne;
-    blur_rows(img, rows_blurred, a0, a1, w, c, g, r, pad, taps);
-    blur_cols(rows_blurred, a0, centred, e0, e1, h, w, c, g, r, taps); /* the local means */
+    const taps_sum_fn taps_sum = taps_sum_for_cpu();
+    blur_rows(img, rows_blurred, a0, a1, w, c, g, r, pad, taps, taps_sum);
+    blur_cols(rows_blurred, a0, centred, e0, e1, h, w, c, g, r, taps, taps_sum); /* the local means */
     const float *img_e = img + (size_t)e0 * n;
     for (size_t i = 0; i < ne; i++) {
         const float d = img_e[i] - centred[i];
         centred[i] = d;
         squares[i] = d * d;
     }
-    blur_rows(squares, rows_blurred, 0, e1 - e0, w, c, g, r, pad, taps);
-    blur_cols(rows_blurred, e0, squares, y0, y1, h, w, c, g, r, taps); /* the local variance */
+    blur_rows(squares, rows_blurred, 0, e1 - e0, w, c, g, r, pad, taps, taps_sum);
+    blur_cols(rows_blurred, e0, squares, y0, y1, h, w, c, g, r, taps, taps_sum); /* the local variance */
     free(taps);
     const size_t no = (size_t)(y1 - y0) * n;
     const float *cen_o = centred + (size_t)(y0 - e0) * n;
