@@ -8,7 +8,10 @@ AVX2-only CPU with
 
     ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 MVDEPTH_NATIVE_AVX512=0 python benchmarks/default_vs_before.py
 
-    python benchmarks/default_vs_before.py [--precision fp32|bf16|auto] [--rounds 20] [--json FILE]
+    python benchmarks/default_vs_before.py [--precision fp32|bf16|auto] [--also int8] [--rounds 20] [--json FILE]
+
+--also PRECISION adds the default in that precision (int8: onnxruntime, `quantize`) to the same turns,
+against the same "before" (in --precision).
 """
 from __future__ import annotations
 
@@ -29,6 +32,8 @@ from speed_parts import K, benchmark_scene, cpu_name, save_before_model, take_tu
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--precision", default="fp32")
+    ap.add_argument("--also", action="append", default=[], metavar="PRECISION",
+                    help="also time the default in this precision, in the same turns (repeatable)")
     ap.add_argument("--rounds", type=int, default=20, help="turns of each (4 timed frames a turn)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
@@ -41,6 +46,8 @@ def main() -> None:
         before_w = save_before_model(Path(tmp) / "before.safetensors")
         predictors = {"default": Predictor(None, precision=args.precision, threads=args.threads),
                       "before": Predictor(before_w, precision=args.precision, method="network", threads=args.threads)}
+        for precision in args.also:
+            predictors[f"default-{precision}"] = Predictor(None, precision=precision, threads=args.threads)
 
         def frame(p: Predictor) -> dict[str, float]:
             p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
@@ -55,6 +62,12 @@ def main() -> None:
           f"default ({res['default_method']}) {med['default']:.1f} ms = {1e3 / med['default']:.1f} FPS, the previous "
           f"default's network {med['before']:.1f} ms = {1e3 / med['before']:.1f} FPS; default / before "
           f"{res['default_over_before']:.2f}x the time")
+    for precision in args.also:
+        name = f"default-{precision}"
+        res[f"{name}_over_before"] = med[name] / med["before"]
+        res[f"{name}_over_default"] = med[name] / med["default"]
+        print(f"  the default in {precision}: {med[name]:.1f} ms = {1e3 / med[name]:.1f} FPS; / before "
+              f"{res[f'{name}_over_before']:.2f}x, / the default in {res['precision']} {res[f'{name}_over_default']:.2f}x")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
 

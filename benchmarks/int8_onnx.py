@@ -1,9 +1,11 @@
 #!/usr/bin/env python
-"""The network in int8 through onnxruntime, against torch fp32 / bf16 and onnxruntime fp32.
+"""The network in int8 through onnxruntime, against torch fp32 / bf16 and onnxruntime fp32 (and
+OpenVINO fp32 / int8 on the same two ONNX files, where `openvino` is installed: not a dependency).
 
-Exports the network (`export.export_onnx`: the shipped model unless --weights),
-quantizes it statically with onnxruntime (QDQ, per-channel int8 weights, uint8 activations,
-calibrated on --calibration generated scenes of seeds 50,000,000 on, which no choice uses), then in
+Exports the network (`export.export_onnx`: the shipped model unless --weights), quantizes it as
+`--precision int8` does (`quantize.quantize_int8`: the entry equalized, QDQ with per-channel int8
+weights and uint8 activations calibrated on --calibration generated scenes of seeds 50,000,000 on,
+which no choice uses, the output head in float), then in
 one process, interleaved in rounds: the network's time on one generated 320x256 scene with two
 measurement frames (torch's prepared network, `Predictor.infer`; onnxruntime's session, its inputs
 from `export.onnx_feed`), and the accuracy of each on --scenes generated scenes (seeds 40,000,000
@@ -15,7 +17,6 @@ as ONEDNN_MAX_CPU_ISA caps oneDNN), so this measures the CPU it runs on only. Ne
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import tempfile
@@ -29,10 +30,10 @@ import torch
 from accuracy import cpu_name  # the scripts' folder is on sys.path
 from mvdepth_cli import Predictor
 from mvdepth_cli.export import export_onnx, onnx_feed
+from mvdepth_cli.quantize import CALIBRATION_SEED, quantize_int8
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.synthetic import SceneGenerator
 
-CALIBRATION_SEED = 50_000_000
 BENCHMARK_SEED = 40_000_000
 
 
@@ -48,8 +49,6 @@ def main() -> int:
     args = ap.parse_args()
     try:
         import onnxruntime as ort
-        from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-        from onnxruntime.quantization.shape_inference import quant_pre_process
     except ImportError:
         sys.exit("this benchmark needs onnxruntime: pip install -e \".[onnx]\"")
     torch.set_num_threads(args.threads)
@@ -61,24 +60,13 @@ def main() -> int:
         s = gen.sample(seed)
         return s, preds["fp32"].cost_volume(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, list(s.world_T_meas))
 
-    class Calibration(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.seeds = iter(range(CALIBRATION_SEED, CALIBRATION_SEED + args.calibration))
-
-        def get_next(self):  # noqa: ANN201 - onnxruntime's interface
-            seed = next(self.seeds, None)
-            return None if seed is None else onnx_feed(*volume(seed)[1])
-
     options = ort.SessionOptions()
     options.intra_op_num_threads = args.threads
     with tempfile.TemporaryDirectory() as tmp:
-        fp32_path, pre_path, int8_path = (Path(tmp) / n for n in ("net.onnx", "pre.onnx", "int8.onnx"))
+        fp32_path, int8_path = Path(tmp) / "net.onnx", Path(tmp) / "int8.onnx"
         export_onnx(fp32_path, args.weights)
-        with contextlib.chdir(tmp):  # the pre-processing leaves scratch files in the working folder
-            quant_pre_process(str(fp32_path), str(pre_path), skip_symbolic_shape=True)
         t0 = time.perf_counter()
-        quantize_static(str(pre_path), str(int8_path), Calibration(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        quantize_int8(preds["fp32"].weights_path, int8_path, scenes=args.calibration, seed=CALIBRATION_SEED)
         print(f"quantized on {args.calibration} generated scenes in {time.perf_counter() - t0:.0f} s")
         sessions = {name: ort.InferenceSession(str(p), options, providers=["CPUExecutionProvider"])
                     for name, p in (("onnxruntime-fp32", fp32_path), ("onnxruntime-int8", int8_path))}
@@ -86,6 +74,17 @@ def main() -> int:
         runs = {f"torch-{p}": pred.infer for p, pred in preds.items()}
         for name, sess in sessions.items():
             runs[name] = lambda ref_norm, cost, sess=sess: sess.run(None, onnx_feed(ref_norm, cost))[0][0, 0]
+        try:
+            import openvino
+        except ImportError:
+            openvino = None
+        if openvino is not None:  # the QDQ model runs in int8 there too
+            core = openvino.Core()
+            config = {"INFERENCE_NUM_THREADS": args.threads, "PERFORMANCE_HINT": "LATENCY",
+                      "INFERENCE_PRECISION_HINT": "f32"}
+            for name, p in (("openvino-fp32", fp32_path), ("openvino-int8", int8_path)):
+                request = core.compile_model(str(p), "CPU", config).create_infer_request()
+                runs[name] = lambda ref_norm, cost, r=request: r.infer(onnx_feed(ref_norm, cost))[0][0, 0]
         _, timed = volume(BENCHMARK_SEED + 3)
         for run in runs.values():
             for _ in range(3):
@@ -108,7 +107,8 @@ def main() -> int:
                 accuracy[name].append([m["l1_rel"], m["l1_inv"], m["cp"]])
     ref = np.median(ms["torch-fp32"])
     result = {"machine": f"{cpu_name()}, {args.threads} threads, torch "
-                         f"{torch.__version__}, onnxruntime {ort.__version__}",
+                         f"{torch.__version__}, onnxruntime {ort.__version__}"
+                         + (f", openvino {openvino.__version__}" if openvino is not None else ""),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rounds": args.rounds, "reps": args.reps,
               "scenes": args.scenes, "rows": {}}
     print(f"{'network':18s} {'ms (median of rounds)':>22s} {'x torch fp32':>13s} {'per round':>10s}   "

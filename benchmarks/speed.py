@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import torch
 
-from mvdepth_cli import cost_volume as cost_volume_module, native
+from mvdepth_cli import cost_volume as cost_volume_module, native, quantize
 from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, ModelSettings, save_model
 from mvdepth_cli.flops import EXCLUDED
 from mvdepth_cli.hardware import cpu_bf16, resolve_precision
@@ -162,6 +162,8 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
              for t in dict.fromkeys((*HYBRID_RULE, SUB_TIER, COARSE_TIER, CONTRAST_W7_TIER, PREVIOUS_CLEAN_TIER))]
     if DEFAULT_WEIGHTS.is_file():  # the network alone with the hybrid's weights (its prior: raw-image costs)
         jobs += [("prior", DEFAULT_WEIGHTS, p, False, "network", None) for p in precisions]
+    if args.device == "cpu" and quantize.available():  # `--precision int8`: onnxruntime (quantized once, cached)
+        jobs += [("default", default_w, "int8", False, m, None) for m in ("hybrid", "network")]
     jobs += [("before", before_w, p, False, "network", None) for p in precisions]
     jobs += [("full", full_w, p, False, "network", None) for p in precisions]
     jobs += [("default", default_w, "bf16", True, "network", None)] if args.compile else []

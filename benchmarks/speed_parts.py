@@ -198,7 +198,8 @@ def bench_model(name: str, weights: Path | None, precision: str, scene: dict, ar
         net = MVDepthNet(s.n_planes, s.width, s.cost_rank)
         h, w = p.net_height, p.net_width  # the network runs at its checkpoint's size (the input is resized)
         flops = count_flops(net, torch.empty(1, 3, h, w), torch.empty(1, s.n_planes, h, w)).flops
-    bound_ms = flops / (gemm[p.precision]["best"] * 1e9) * 1e3
+    # int8 against the fp32 GEMM rate (no int8 GEMM is timed): "x bound" < 1 is then possible
+    bound_ms = flops / (gemm[p.precision if p.precision in gemm else "fp32"]["best"] * 1e9) * 1e3
     if method == "hybrid":
         ref_norm, cost = p.cost_volume(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
         chosen = p.depth_method.tier(hybrid_statistics(np.ascontiguousarray(cost))[1])

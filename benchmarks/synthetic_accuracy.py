@@ -38,9 +38,10 @@ KINDS = ("ordinary", "clean", "ordinary-wide", "clean-wide", *(k for k in (*SELE
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp")
 
 
-def evaluate(weights: Path, method: str, scenes: list, threads: int | None) -> dict[str, float]:
+def evaluate(weights: Path, method: str, scenes: list, threads: int | None,
+             precision: str = "fp32") -> dict[str, float]:
     """Mean metrics of one checkpoint over the scenes ((sample, measurement poses) each)."""
-    predictor = Predictor(weights=weights, threads=threads, method=method)
+    predictor = Predictor(weights=weights, threads=threads, method=method, precision=precision)
     rows = []
     for s, meas_T in scenes:
         inv = predictor.predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, meas_T)
@@ -54,6 +55,9 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=80)
     parser.add_argument("--kinds", default="ordinary,clean", help=f"comma-separated, of {', '.join(KINDS)}")
     parser.add_argument("--methods", default=DEFAULT_METHOD)
+    parser.add_argument("--precisions", default="fp32",
+                        help="comma-separated network precisions, each a row (int8: onnxruntime); fp32 rows are "
+                             "keyed by the method alone in the JSON, others METHOD@PRECISION")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -66,14 +70,16 @@ def main() -> None:
     scenes = {kind: [kind_sample(kind, gen, FIRST_SEED + k) for k in range(args.scenes)]
               for kind in kinds for gen in [kind_generator(kind)]}
     results: dict = {}
-    print(f"{'checkpoint':48s} {'method':8s} " + " ".join(f"{kind[:5]:>5s} {'L1-rel':>7s} {'L1-inv':>7s} {'C.P. %':>7s}"
+    print(f"{'checkpoint':48s} {'method':13s} " + " ".join(f"{kind[:5]:>5s} {'L1-rel':>7s} {'L1-inv':>7s} {'C.P. %':>7s}"
                                                           for kind in kinds) + f" {'mean C.P.':>9s}")
     for path in args.checkpoints:
-        for method in [m for m in args.methods.split(",") if m]:
-            r = results.setdefault(str(path), {})[method] = {kind: evaluate(path, method, scenes[kind], args.threads)
-                                                              for kind in kinds}
+        for method, precision in [(m, p) for m in args.methods.split(",") if m
+                                  for p in args.precisions.split(",") if p]:
+            row = method if precision == "fp32" else f"{method}@{precision}"
+            r = results.setdefault(str(path), {})[row] = {
+                kind: evaluate(path, method, scenes[kind], args.threads, precision) for kind in kinds}
             r["mean_cp"] = float(np.mean([r[kind]["cp"] for kind in kinds]))
-            print(f"{str(path)[-48:]:48s} {method:8s} " + " ".join(
+            print(f"{str(path)[-48:]:48s} {row:13s} " + " ".join(
                 f"{'':5s} {r[k]['l1_rel']:7.4f} {r[k]['l1_inv']:7.4f} {r[k]['cp']:7.2f}" for k in kinds)
                 + f" {r['mean_cp']:9.2f}", flush=True)
     print(f"{args.scenes} generated scenes per kind (seeds {FIRST_SEED}-{FIRST_SEED + args.scenes - 1}), 320x256, "

@@ -10,7 +10,7 @@ import os
 
 import torch
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16", "int8")  # int8: onnxruntime on a CPU (`quantize`)
 # oneDNN's ISA caps (ONEDNN_MAX_CPU_ISA / DNNL_MAX_CPU_ISA), lowest first: bf16 instructions begin at
 # AVX512_CORE_BF16; AMX at AVX512_CORE_AMX.
 _ISA_ORDER = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI",

@@ -23,13 +23,14 @@ from .hardware import PRECISIONS, resolve_precision
 from .inference import InferenceNetwork, optimize_for_inference
 from .methods import (DEFAULT_METHOD, HYBRID_CLEAN, HYBRID_NOISY, HYBRID_RULE, HYBRID_SIZE, METHODS, NETWORK_METHODS,
                       DepthMethod, Hybrid, make_method)
+from .quantize import OnnxNetwork, int8_model
 from .views import prepare_views
 
 # the names importers take from here (the methods' constants live in `methods`)
 __all__ = ["DEFAULT_METHOD", "HYBRID_CLEAN", "HYBRID_NOISY", "HYBRID_RULE", "HYBRID_SIZE",
            "METHODS", "MIN_BASELINE_M", "NETWORK_METHODS", "Predictor", "resolve_device"]
 MIN_BASELINE_M = 1e-4
-_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16, "int8": torch.float32}
 
 
 def resolve_device(device: str) -> torch.device:
@@ -77,9 +78,10 @@ class Predictor:
     the left-right check for one measurement image, `occlusion.inconsistent`; None: the rule's, 0: none),
     sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
-    precision: fp32 | bf16 | fp16 for the network, or auto (bf16 where the device computes it
-    natively, else fp32: `hardware.resolve_precision`); `precision` then holds the one chosen and
-    `precision_reason` why. net_size: (W, H), multiples of 32 (None: the checkpoint's).
+    precision: fp32 | bf16 | fp16 for the network, int8 (a CPU only: the network quantized and run by
+    onnxruntime, `quantize.OnnxNetwork`; the `onnx` extra; quantized once per weights file and
+    cached), or auto (bf16 where the device computes it natively, else fp32:
+    `hardware.resolve_precision`); `precision` then holds the one chosen and `precision_reason` why. net_size: (W, H), multiples of 32 (None: the checkpoint's).
     threads: torch intra-op and cost-volume threads (process-wide torch setting; None = leave as is).
     fuse, compile, trace: how the network is run (`inference.optimize_for_inference`); `traced` says
     whether it runs as a TorchScript graph, `n_fused` how many convolutions were fused.
@@ -95,6 +97,8 @@ class Predictor:
             raise MvdepthError(f"unknown precision '{precision}' (use {', '.join(PRECISIONS)})")
         self.device = resolve_device(device)
         self.precision, self.precision_reason = resolve_precision(precision, self.device)
+        if self.precision == "int8" and self.device.type != "cpu":
+            raise MvdepthError("precision int8 runs on a CPU (onnxruntime); on CUDA use fp16 or bf16")
         if threads is not None:
             if int(threads) < 1:
                 raise MvdepthError(f"threads must be at least 1, got {threads}")
@@ -113,8 +117,12 @@ class Predictor:
         if w % 32 or h % 32:
             raise MvdepthError(f"network size {w}x{h} must be a multiple of 32")
         self.net_width, self.net_height = w, h
-        self.network: InferenceNetwork | None = None if model is None else optimize_for_inference(
-            model, self.device, self.dtype, self.settings.n_planes, fuse=fuse, compile=compile, trace=trace)
+        self.network: InferenceNetwork | OnnxNetwork | None = None
+        if model is not None and self.precision == "int8":
+            self.network = OnnxNetwork(model.eval(), int8_model(self.weights_path), threads)
+        elif model is not None:
+            self.network = optimize_for_inference(model, self.device, self.dtype, self.settings.n_planes, fuse=fuse,
+                                                  compile=compile, trace=trace)
         self.inv_depths = inverse_depth_planes(self.settings.n_planes, self.settings.min_depth, self.settings.max_depth)
         self.last_timings: dict[str, float] = {}
 
