@@ -19,6 +19,7 @@ import hashlib
 import importlib.util
 import os
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -181,33 +182,44 @@ class OnnxNetwork:
     """The network run by onnxruntime, called as `inference.InferenceNetwork`: (normalised reference
     (H, W, 3), cost volume (D, H, W)) -> finest-scale inverse depth (H, W) float32 (1/m). model: the
     torch network it was made from (fp32; for its settings and introspection, not run); path: the
-    ONNX file; threads: onnxruntime's intra-op threads (None: its own choice)."""
+    ONNX file; threads: onnxruntime's intra-op threads (None: its own choice). A call's own `threads`
+    (a sequence's frames predicted at once get a share of the cores each) runs on a session of that
+    many threads, made the first time it is asked for."""
 
     model: nn.Module
     path: Path
     threads: int | None = None
-    session: Any = field(init=False, repr=False)
     n_fused: int = 0
     traced: bool = False
+    _sessions: dict = field(default_factory=dict, init=False, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
 
     def __post_init__(self) -> None:
         require()
-        import onnxruntime
+        self.session = self._session(self.threads)
 
-        options = onnxruntime.SessionOptions()
-        if self.threads is not None:
-            options.intra_op_num_threads = int(self.threads)
-        # its worker threads would spin after each run, taking the cores from the refinement after it
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        try:
-            self.session = onnxruntime.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for a bad file
-            raise MvdepthError(f"{self.path}: not a model onnxruntime can run ({str(e).splitlines()[0]}); delete it "
-                               "to quantize again") from None
+    def _session(self, threads: int | None) -> Any:
+        with self._lock:
+            if threads not in self._sessions:
+                import onnxruntime
+
+                options = onnxruntime.SessionOptions()
+                if threads is not None:
+                    options.intra_op_num_threads = int(threads)
+                # its worker threads would spin after each run, taking the cores from the refinement after it
+                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+                try:
+                    self._sessions[threads] = onnxruntime.InferenceSession(str(self.path), options,
+                                                                           providers=["CPUExecutionProvider"])
+                except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for a bad file
+                    raise MvdepthError(f"{self.path}: not a model onnxruntime can run ({str(e).splitlines()[0]}); "
+                                       "delete it to quantize again") from None
+            return self._sessions[threads]
 
     net = property(lambda self: self.session)
 
     def __call__(self, ref_norm_hw3: np.ndarray, cost_dhw: np.ndarray, threads: int | None = None) -> np.ndarray:
         from .export import onnx_feed
 
-        return np.asarray(self.session.run(None, onnx_feed(ref_norm_hw3, np.asarray(cost_dhw)))[0][0, 0], np.float32)
+        session = self.session if threads is None or threads == self.threads else self._session(threads)
+        return np.asarray(session.run(None, onnx_feed(ref_norm_hw3, np.asarray(cost_dhw)))[0][0, 0], np.float32)

@@ -118,6 +118,9 @@ def test_int8_network_equals_fp32_within_its_tolerance(cache, made):
     assert np.abs(b - a).mean() / np.abs(a).mean() < 0.03
     inv = int8.predict(s.ref_rgb, s.meas_rgbs, s.K, s.world_T_ref, list(s.world_T_meas))
     assert inv.shape == (96, 128) and np.isfinite(inv).all()
+    # a call's own thread count (a sequence's frames at once) runs on a session of its own, the same numbers
+    np.testing.assert_allclose(int8.network(ref, cost, threads=1), b, rtol=0, atol=1e-6)
+    assert 1 in int8.network._sessions
 
 
 @needs_ort
