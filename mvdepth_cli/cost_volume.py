@@ -135,6 +135,9 @@ def cost_volume_fast(
 
 
 FALLBACK_MARGIN = 0.10
+# best of 5 each, in turns: with 3, a host whose speed moves within seconds once took the kernel on a
+# Zen 3 EPYC where OpenCV's warps were 17-27 % faster (measured 2026-12-21)
+COST_PATH_REPEATS = 5
 COST_PATHS: dict[tuple, str] = {}  # (H, W, D, frames, threads) of (D, H, W) volumes -> the faster path, once measured
 _COST_PATHS_LOCK = threading.Lock()
 
@@ -152,7 +155,8 @@ def cost_path(key: tuple, run_native: Callable[[], None], run_opencv: Callable[[
         return forced
     with _COST_PATHS_LOCK:
         if key not in COST_PATHS:
-            COST_PATHS[key] = faster_path({"native": run_native, "opencv": run_opencv}, margin=FALLBACK_MARGIN)
+            COST_PATHS[key] = faster_path({"native": run_native, "opencv": run_opencv}, repeats=COST_PATH_REPEATS,
+                                          margin=FALLBACK_MARGIN)
         return COST_PATHS[key]
 
 
