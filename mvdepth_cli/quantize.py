@@ -1,15 +1,15 @@
 """The network in int8 through onnxruntime: `Predictor(precision="int8")`, `--precision int8`.
 
 On a CPU without native bf16 (AVX2 only: most laptops, AMD Zen 2/3) int8 convolutions are the
-cheaper arithmetic: onnxruntime's u8 x s8 kernels ran the default network in 0.70-0.80x of torch's
-fp32 time on a 2-core AMD EPYC (Zen 3), with the same accuracy on generated scenes to 0.4 % (README,
-`benchmarks/int8_onnx.py`). The model is quantized statically: the network exported to ONNX
-(`export.export_onnx`), QDQ nodes with per-channel int8 weights and uint8 activations whose ranges
-are calibrated on the cost volumes of `CALIBRATION_SCENES` generated scenes (seeds from
-`CALIBRATION_SEED`, which no training or choice uses), after the entry is equalized so that one
-scale suits the image and the costs (`equalize_entry`), the output head left in float
-(`output_head`). That takes a few seconds once per weights
-file; the result is cached (`cache_dir()`), keyed by the weights' sha256 and onnxruntime's version.
+cheaper arithmetic. On a 2-core AMD EPYC (Zen 3) onnxruntime's u8 x s8 kernels ran the network in
+0.75x of torch's fp32 time and the default end to end in 0.84x, the hybrid's figures on six
+generated kinds within 1 % of fp32's (README, `benchmarks/int8_onnx.py`). The model is quantized
+statically: the network's entry equalized so that one scale suits the image and the costs
+(`equalize_entry`), exported to ONNX (`export.export_onnx`), QDQ nodes with per-channel int8
+weights and uint8 activations whose ranges are calibrated on the cost volumes of
+`CALIBRATION_SCENES` generated scenes (seeds from `CALIBRATION_SEED`, which no training or choice
+uses), the output head left in float (`output_head`). That takes 10-15 s once per weights file; the
+result is cached (`cache_dir()`), keyed by the weights' sha256, onnxruntime's version and `RECIPE`.
 Needs the `onnx` extra.
 """
 from __future__ import annotations
