@@ -186,7 +186,8 @@ def models_section(args: argparse.Namespace, tmp: Path, scene: dict, precisions:
 
 def avx2_section(args: argparse.Namespace, res: dict) -> None:
     """The same rows as on an AVX2-only CPU, in the same run (a subprocess with oneDNN capped)."""
-    # the compiled cost volumes' AVX-512 sampling off too; the other compiled kernels pick their path by cpuid
+    # the compiled cost volumes' AVX-512 sampling and the contrast's 512-bit filter off too; the other compiled
+    # kernels pick their clone by cpuid
     env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2", "MVDEPTH_NATIVE_AVX512": "0"}
     cmd = [sys.executable, __file__, "--models-only", "--device", args.device] + (["--quick"] if args.quick else []) \
         + (["--threads", str(args.threads)] if args.threads else [])

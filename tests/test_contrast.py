@@ -77,3 +77,15 @@ def test_the_compiled_kernel_gives_opencvs_numbers_on_any_number_of_threads(shap
     np.testing.assert_allclose(out, reference, atol=5e-5)
     for threads in (2, 3, None, 64):  # bands of rows: each output pixel's sums are the same
         assert np.array_equal(local_contrast(img, sigma, threads=threads), out)
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled kernels were not built")
+@pytest.mark.parametrize("shape", [(64, 80, 3), (37, 45, 3), (9, 7, 1), (50, 107, 3)])
+def test_the_kernels_register_widths_give_the_same_numbers(shape: tuple, monkeypatch) -> None:
+    # where the CPU has AVX-512 the filter's 512-bit body runs, with MVDEPTH_NATIVE_AVX512=0 the
+    # 256-bit one (on an AVX2-only CPU both are that one): the same sums lane by lane, so equal bits;
+    # rows of 240, 135, 7 and 321 floats leave every kind of tail
+    img = np.random.default_rng(shape[1]).uniform(-1.0, 3.0, shape).astype(np.float32)
+    wide = local_contrast(img, 2.5)
+    monkeypatch.setenv("MVDEPTH_NATIVE_AVX512", "0")
+    assert np.array_equal(local_contrast(img, 2.5), wide)
