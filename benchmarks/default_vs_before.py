@@ -67,7 +67,8 @@ def main() -> None:
         res[f"{name}_over_before"] = med[name] / med["before"]
         res[f"{name}_over_default"] = med[name] / med["default"]
         print(f"  the default in {precision}: {med[name]:.1f} ms = {1e3 / med[name]:.1f} FPS; / before "
-              f"{res[f'{name}_over_before']:.2f}x, / the default in {res['precision']} {res[f'{name}_over_default']:.2f}x")
+              f"{res[f'{name}_over_before']:.2f}x, / the default in {res['precision']} "
+              f"{res[f'{name}_over_default']:.2f}x")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
 

@@ -30,7 +30,7 @@ import torch
 from accuracy import cpu_name  # the scripts' folder is on sys.path
 from mvdepth_cli import Predictor
 from mvdepth_cli.export import export_onnx, onnx_feed
-from mvdepth_cli.quantize import CALIBRATION_SEED, quantize_int8
+from mvdepth_cli.quantize import quantize_int8
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.synthetic import SceneGenerator
 
@@ -66,7 +66,7 @@ def main() -> int:
         fp32_path, int8_path = Path(tmp) / "net.onnx", Path(tmp) / "int8.onnx"
         export_onnx(fp32_path, args.weights)
         t0 = time.perf_counter()
-        quantize_int8(preds["fp32"].weights_path, int8_path, scenes=args.calibration, seed=CALIBRATION_SEED)
+        quantize_int8(preds["fp32"].weights_path, int8_path, scenes=args.calibration)
         print(f"quantized on {args.calibration} generated scenes in {time.perf_counter() - t0:.0f} s")
         sessions = {name: ort.InferenceSession(str(p), options, providers=["CPUExecutionProvider"])
                     for name, p in (("onnxruntime-fp32", fp32_path), ("onnxruntime-int8", int8_path))}

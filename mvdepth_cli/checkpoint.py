@@ -10,6 +10,7 @@ Nothing is ever fully unpickled: torch files go through `torch.load(weights_only
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import pickle
@@ -37,6 +38,15 @@ DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "mvdepth-default.safetenso
 NETWORK_WEIGHTS = Path(__file__).parent / "weights" / "mvdepth-network.safetensors"
 # what each file is called where outputs name the weights they came from
 SHIPPED_NAMES = {DEFAULT_WEIGHTS: "default", NETWORK_WEIGHTS: "default-network"}
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a file's bytes, hex (read in 1 MiB blocks)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def shipped_weights(method: str) -> Path:

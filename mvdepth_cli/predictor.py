@@ -81,7 +81,8 @@ class Predictor:
     precision: fp32 | bf16 | fp16 for the network, int8 (a CPU only: the network quantized and run by
     onnxruntime, `quantize.OnnxNetwork`; the `onnx` extra; quantized once per weights file and
     cached), or auto (bf16 where the device computes it natively, else fp32:
-    `hardware.resolve_precision`); `precision` then holds the one chosen and `precision_reason` why. net_size: (W, H), multiples of 32 (None: the checkpoint's).
+    `hardware.resolve_precision`); `precision` then holds the one chosen and `precision_reason` why.
+    net_size: (W, H), multiples of 32 (None: the checkpoint's).
     threads: torch intra-op and cost-volume threads (process-wide torch setting; None = leave as is).
     fuse, compile, trace: how the network is run (`inference.optimize_for_inference`); `traced` says
     whether it runs as a TorchScript graph, `n_fused` how many convolutions were fused.

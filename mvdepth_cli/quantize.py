@@ -15,7 +15,6 @@ Needs the `onnx` extra.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import importlib.util
 import os
 import tempfile
@@ -29,6 +28,7 @@ import torch
 from torch import nn
 
 from .atomic import atomic_path
+from .checkpoint import file_sha256
 from .errors import MvdepthError
 from .model import MVDepthNet
 
@@ -59,14 +59,6 @@ def cache_dir() -> Path:
         return Path(os.environ["MVDEPTH_CACHE_DIR"])
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "mvdepth"
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @torch.no_grad()
@@ -112,7 +104,8 @@ def quantize_int8(weights: str | Path, out: str | Path, scenes: int | None = Non
     from .predictor import Predictor
     from .synthetic import SceneGenerator
 
-    predictor = Predictor(weights=weights, method="network", precision="fp32")
+    # only its cost volumes are used: the network is neither fused nor traced
+    predictor = Predictor(weights=weights, method="network", precision="fp32", fuse=False, trace=False)
     generator = SceneGenerator(width=CALIBRATION_SIZE[0], height=CALIBRATION_SIZE[1], n_meas=(2, 2))
     feeds = []
     for s in tqdm(range(seed, seed + scenes), desc="int8 calibration", unit="scene", leave=False, disable=None):
@@ -166,7 +159,7 @@ def int8_model(weights: str | Path) -> Path:
     import onnxruntime
 
     weights = Path(weights)
-    path = cache_dir() / f"{_sha256(weights)[:20]}-ort{onnxruntime.__version__}-r{RECIPE}-int8.onnx"
+    path = cache_dir() / f"{file_sha256(weights)[:20]}-ort{onnxruntime.__version__}-r{RECIPE}-int8.onnx"
     if not path.is_file():
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

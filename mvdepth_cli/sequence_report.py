@@ -3,15 +3,13 @@ the inputs and settings) and timing.json (frames per second, time per stage), bu
 and the recorder's tallies; the model description both the summary and the resume record use."""
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from .checkpoint import weights_name
+from .checkpoint import file_sha256, weights_name
 from .datasets import Sequence
 from .metrics import FRAME_KEYS
 from .predictor import NETWORK_METHODS, Predictor
@@ -47,14 +45,6 @@ def mean_of_rows(rows_nk: np.ndarray) -> dict[str, float]:
     return out
 
 
-def _sha256_16(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
-
-
 def model_info(predictor: Predictor) -> dict:
     """What produced the depth maps, without paths: method, mvdepth's version, weights file name
     ("default" / "default-network" for the shipped ones) and hash, settings. (Also the resume
@@ -63,7 +53,7 @@ def model_info(predictor: Predictor) -> dict:
     info: dict = {"method": predictor.method, "mvdepth_version": __version__}
     if predictor.method in NETWORK_METHODS:
         path = predictor.weights_path
-        digest = _sha256_16(path) if path is not None and path.is_file() else None
+        digest = file_sha256(path)[:16] if path is not None and path.is_file() else None
         info.update(weights=None if path is None else weights_name(path),
                     weights_sha256=digest, source=s.source, width=s.width, cost_rank=s.cost_rank,
                     cost_images=s.cost_images,

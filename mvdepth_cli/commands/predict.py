@@ -34,7 +34,8 @@ from .pose_options import pose_options
                    "surface beside them, with a left-right check where there is one measurement image (twice the "
                    "time there); fill: the fill without that check; off: neither.")
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16", "int8"]), default="auto", show_default=True,
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16", "int8"]), default="auto",
+              show_default=True,
               help="Network precision; auto = bf16 where the CPU (AMX, AVX512-BF16) or GPU computes it natively, "
                    "else fp32; int8 = the network quantized and run by onnxruntime on a CPU (the onnx extra; "
                    "quantized once, cached): faster where the CPU has no native bf16.")
