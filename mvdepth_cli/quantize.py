@@ -8,7 +8,7 @@ statically: the network's entry equalized so that one scale suits the image and 
 (`equalize_entry`), exported to ONNX (`export.export_onnx`), QDQ nodes with per-channel int8
 weights and uint8 activations whose ranges are calibrated on the cost volumes of
 `CALIBRATION_SCENES` generated scenes (seeds from `CALIBRATION_SEED`, which no training or choice
-uses), the output head left in float (`output_head`). That takes 10-15 s once per weights file; the
+uses), the output head left in float (`output_head`). That takes 9-15 s (2-core Zen 3 EPYC) once per weights file; the
 result is cached (`cache_dir()`), keyed by the weights' sha256, onnxruntime's version and `RECIPE`.
 Needs the `onnx` extra.
 """
