@@ -8,10 +8,12 @@ AVX2-only CPU with
 
     ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 MVDEPTH_NATIVE_AVX512=0 python benchmarks/default_vs_before.py
 
-    python benchmarks/default_vs_before.py [--precision fp32|bf16|auto] [--also int8] [--rounds 20] [--json FILE]
+    python benchmarks/default_vs_before.py [--precision fp32|bf16|auto] [--also int8] [--other WEIGHTS]
+                                           [--rounds 20] [--json FILE]
 
 --also PRECISION adds the default in that precision (int8: onnxruntime, `quantize`) to the same turns,
-against the same "before" (in --precision).
+against the same "before" (in --precision); --other WEIGHTS adds the default method over other
+weights (a candidate, or the default's file before a change), each network at its own checkpoint's size.
 """
 from __future__ import annotations
 
@@ -34,6 +36,10 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32")
     ap.add_argument("--also", action="append", default=[], metavar="PRECISION",
                     help="also time the default in this precision, in the same turns (repeatable)")
+    ap.add_argument("--other", type=Path, default=None, metavar="WEIGHTS",
+                    help="also time the default method over these weights, in the same turns (a candidate, or the "
+                         "file the default shipped before a change: `git show REV:mvdepth_cli/weights/"
+                         "mvdepth-default.safetensors`)")
     ap.add_argument("--rounds", type=int, default=20, help="turns of each (4 timed frames a turn)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
@@ -48,6 +54,8 @@ def main() -> None:
                       "before": Predictor(before_w, precision=args.precision, method="network", threads=args.threads)}
         for precision in args.also:
             predictors[f"default-{precision}"] = Predictor(None, precision=precision, threads=args.threads)
+        if args.other is not None:
+            predictors["other"] = Predictor(args.other, precision=args.precision, threads=args.threads)
 
         def frame(p: Predictor) -> dict[str, float]:
             p.predict(scene["ref"], scene["meas"], K, scene["ref_T"], scene["meas_T"])
@@ -69,6 +77,14 @@ def main() -> None:
         print(f"  the default in {precision}: {med[name]:.1f} ms = {1e3 / med[name]:.1f} FPS; / before "
               f"{res[f'{name}_over_before']:.2f}x, / the default in {res['precision']} "
               f"{res[f'{name}_over_default']:.2f}x")
+    if args.other is not None:
+        res["other_weights"] = str(args.other)
+        res["other_over_default"] = med["other"] / med["default"]
+        res["net_size_px"] = {name: [predictors[name].net_width, predictors[name].net_height]
+                              for name in ("default", "other")}
+        print(f"  the default method over {args.other} ({predictors['other'].net_width}x"
+              f"{predictors['other'].net_height}): {med['other']:.1f} ms = {1e3 / med['other']:.1f} FPS; "
+              f"it / the default {res['other_over_default']:.2f}x the time")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
 
