@@ -113,8 +113,13 @@ WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (
 VERY_WIDE_BASELINE = "-vwide"
 VERY_WIDE_SCALE = 6.0
 BASELINE_SUFFIXES = {WIDE_BASELINE: WIDE_BASELINE_SCALE, VERY_WIDE_BASELINE: VERY_WIDE_SCALE}  # suffix -> factor
+# a kind's marker (before any "+pose" and "-1") for GLOSS_SHARE of the surfaces glossy
+# (`SceneGenerator(gloss=...)`: view-dependent reflections of lights and bright environment lobes)
+GLOSS = "-gloss"
+GLOSS_SHARE = 0.5
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
-              "clean-1-wide", "ordinary-vwide", "clean-1-vwide")  # --kinds may add them
+              "clean-1-wide", "ordinary-vwide", "clean-1-vwide", "ordinary-gloss", "clean-gloss", "light-gloss",
+              "ordinary-gloss+pose", "clean-gloss-1")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
 # degrees of rotation, metres of translation per axis (one sigma): a good SLAM / VIO system's
 # errors ("+pose") and three times those ("+pose3": a weaker one, or a headset's tracking)
@@ -140,12 +145,14 @@ WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (
 
 
 def kind_generator(kind: str) -> SceneGenerator:
-    """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames and baselines."""
+    """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames, baselines and gloss."""
+    gloss = GLOSS_SHARE if GLOSS in kind else 0.0
+    kind = kind.replace(GLOSS, "")
     suffix = next((s for s in BASELINE_SUFFIXES if kind.endswith(s)), "")
     n_meas = 1 if kind.removesuffix(suffix).endswith(ONE_FRAME) else 2
     return SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
                           sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
-                          baseline_scale=BASELINE_SUFFIXES.get(suffix, 1.0))
+                          baseline_scale=BASELINE_SUFFIXES.get(suffix, 1.0), gloss=gloss)
 
 
 def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np.ndarray]]:

@@ -10,11 +10,12 @@ import torch.nn.functional as F
 from mvdepth_cli.synthetic.cameras import MAX_DEPTH_M, MIN_DEPTH_M, measurement_poses, random_intrinsics, reference_pose
 from mvdepth_cli.synthetic.render import cast, make_rays
 from mvdepth_cli.synthetic.shading import SceneTensors, shade
-from mvdepth_cli.synthetic.scenes import Scene, open_scene, room_scene
+from mvdepth_cli.synthetic.scenes import Scene, add_gloss, open_scene, room_scene
 from mvdepth_cli.synthetic.textures import TextureBank
 
 OPEN_SCENE_SHARE = 0.15
 PROBE_W, PROBE_H = 32, 24
+GLOSS_STREAM = 0x61055  # the second key of the gloss draws' generator (seed, GLOSS_STREAM)
 
 
 @dataclass
@@ -53,14 +54,17 @@ class SceneGenerator:
     (noise sigmas, blur sigma, vignetting, the between-frame gain ratios in log) for photometry
     between the two; 1 = ordinary, and `clean` wins over it. `baseline_scale` multiplies the
     measurement frames' baselines (3: a wide-baseline rig, several pixels of image motion between
-    neighbouring planes, as in stereo benchmarks). The texture bank is built once from
+    neighbouring planes, as in stereo benchmarks). `gloss` in [0, 1] makes about that share of the surfaces glossy
+(`scenes.add_gloss`: view-dependent reflections of the lights and of bright environment lobes),
+drawn from a second generator of the seed, so that everything else stays the seed's sample; 0 (the
+default) renders matte surfaces only, as before. The texture bank is built once from
     `texture_seed`; a sample depends only on (seed, settings, device).
     """
 
     def __init__(
         self, height: int = 256, width: int = 320, n_meas: tuple[int, int] = (1, 2), device: str = "cpu",
         supersample: int = 1, texture_seed: int = 0, meas_depth: bool = False, clean: bool = False,
-        sensor: float = 1.0, baseline_scale: float = 1.0,
+        sensor: float = 1.0, baseline_scale: float = 1.0, gloss: float = 0.0,
     ) -> None:
         if not (1 <= n_meas[0] <= n_meas[1]):
             raise ValueError(f"n_meas must be (min, max) with 1 <= min <= max, got {n_meas}")
@@ -70,6 +74,9 @@ class SceneGenerator:
             raise ValueError(f"sensor must be in [0, 1], got {sensor}")
         if not (np.isfinite(baseline_scale) and baseline_scale > 0):
             raise ValueError(f"baseline_scale must be finite and > 0, got {baseline_scale}")
+        if not 0.0 <= gloss <= 1.0:
+            raise ValueError(f"gloss must be in [0, 1], got {gloss}")
+        self.gloss = float(gloss)
         self.height, self.width, self.n_meas = height, width, n_meas
         self.device = torch.device(device)
         self.supersample = supersample
@@ -115,6 +122,8 @@ class SceneGenerator:
             photo = [_weakened(p, photo[0].gain_3, self.sensor) for p in photo]
             vignette *= self.sensor
 
+        if self.gloss > 0:
+            add_gloss(scene, np.random.default_rng([int(seed), GLOSS_STREAM]), self.gloss)
         st = SceneTensors.from_scene(scene, self.device)
         K_ss = _supersampled_K(K, s)
         rays_ss = make_rays(K_ss, H * s, W * s, self.device)

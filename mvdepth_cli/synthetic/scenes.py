@@ -39,6 +39,13 @@ class Scene:
     room_lo_3: np.ndarray | None = None  # room interior bounds (None for open scenes)
     room_hi_3: np.ndarray | None = None
     targets: list[np.ndarray] = field(default_factory=list)  # points worth looking at
+    # View-dependent gloss (none unless a generator adds it: `add_gloss`): per surface the specular
+    # reflectance (0 = matte) and the sharpness of its lobe, and the environment it reflects as
+    # von Mises-Fisher lobes at infinity (unit world directions, amplitudes): windows, ceiling lights
+    spec_s: np.ndarray | None = None
+    sharp_s: np.ndarray | None = None
+    env_dir_j3: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    env_amp_j: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def add(self, kind: int, R: np.ndarray, c: np.ndarray, h: np.ndarray, material: tuple) -> None:
         tex, scale, angle, off, tint = material
@@ -239,3 +246,18 @@ def _light(scene: Scene, rng: np.random.Generator) -> None:
     scene.ambient = float(rng.uniform(0.25, 0.6))
     scene.diffuse = float(rng.uniform(0.2, 0.8))
     scene.light_rgb_3 = np.clip(rng.normal(1.0, 0.06, 3), 0.8, 1.2)
+
+
+def add_gloss(scene: Scene, rng: np.random.Generator, share: float) -> None:
+    """Make about `share` of the surfaces glossy (specular reflectance 0.1-0.6, lobe sharpness 20-1,000,
+    log-uniform) and give the scene 2-4 bright environment lobes (ceiling lights, windows) to reflect,
+    besides its light and lamp. Draws only from `rng`, so the scene itself is unchanged."""
+    n = len(scene.kind_s)
+    glossy = rng.random(n) < share
+    scene.spec_s = np.where(glossy, rng.uniform(0.1, 0.6, n), 0.0)
+    scene.sharp_s = np.exp(rng.uniform(np.log(20.0), np.log(1000.0), n))
+    j = int(rng.integers(2, 5))
+    d = rng.normal(size=(j, 3))
+    d[:, 2] = np.abs(d[:, 2]) + 0.2  # from above, mostly
+    scene.env_dir_j3 = d / np.linalg.norm(d, axis=1, keepdims=True)
+    scene.env_amp_j = rng.uniform(0.5, 2.0, j)

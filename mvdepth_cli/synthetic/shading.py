@@ -1,8 +1,12 @@
-"""View-independent shading of ray hits: world-space UV texturing and Lambertian light (torch).
+"""Shading of ray hits: world-space UV texturing, Lambertian light, and optional gloss (torch).
 
-Everything a pixel shows depends only on the surface point (albedo from textures fixed to the
-surface, light from a direction, an ambient term and a point lamp), never on the view direction,
-so views agree up to their own camera response. Per-pixel work is done on (N,) component planes.
+Without gloss everything a pixel shows depends only on the surface point (albedo from textures
+fixed to the surface, light from a direction, an ambient term and a point lamp), never on the view
+direction, so views agree up to their own camera response. Glossy surfaces (`Scene.spec_s`, set by
+`scenes.add_gloss`) add a specular term that does depend on it: the light, the lamp and the scene's
+environment lobes reflected about the normal, which move across the surface as the camera moves
+and match at the depth of the reflected thing, not of the surface. Per-pixel work is done on (N,)
+component planes.
 """
 from __future__ import annotations
 
@@ -32,6 +36,8 @@ class SceneTensors:
     face_fk: torch.Tensor  # (15, FACES * S) float32
     kind_k: torch.Tensor  # (FACES * S,) surface kind of each face key
     tex_k: torch.Tensor  # (FACES * S,) texture id of each face key
+    spec_k: torch.Tensor | None = None  # (FACES * S,) specular reflectance of each face key (None: no gloss)
+    sharp_k: torch.Tensor | None = None  # (FACES * S,) sharpness of its specular lobe
 
     @staticmethod
     def from_scene(scene: Scene, device: torch.device | str) -> "SceneTensors":
@@ -53,11 +59,16 @@ class SceneTensors:
             faces[:, f, TINT_:TINT_ + 3] = np.asarray(scene.tint_s3)
             faces[:, f, FTPM_] = tpm
         f32 = dict(dtype=torch.float32, device=device)
+        glossy = scene.spec_s is not None and bool(np.any(np.asarray(scene.spec_s) > 0))
+        gloss = {} if not glossy else dict(
+            spec_k=torch.as_tensor(np.repeat(np.asarray(scene.spec_s), FACES), **f32),
+            sharp_k=torch.as_tensor(np.repeat(np.asarray(scene.sharp_s), FACES), **f32))
         return SceneTensors(
             surface_fs=torch.as_tensor(surface.T.copy(), **f32),
             face_fk=torch.as_tensor(faces.reshape(n * FACES, 15).T.copy(), **f32),
             kind_k=torch.as_tensor(np.repeat(np.asarray(scene.kind_s), FACES), dtype=torch.int64, device=device),
             tex_k=torch.as_tensor(np.repeat(np.asarray(scene.tex_s), FACES), dtype=torch.int64, device=device),
+            **gloss,
         )
 
 
@@ -107,7 +118,10 @@ def shade(scene: Scene, st: SceneTensors, bank: TextureBank, rays: Rays, world_T
         dist2 = to_lamp[0] * to_lamp[0] + to_lamp[1] * to_lamp[1] + to_lamp[2] * to_lamp[2]
         cos_lamp = (n[0] * to_lamp[0] + n[1] * to_lamp[1] + n[2] * to_lamp[2]) * torch.rsqrt(dist2)
         light = light + cos_lamp.clamp_min_(0.0) * scene.lamp_power / (1.0 + dist2)
-    colour = albedo * torch.stack(ft[TINT_:TINT_ + 3]) * light * torch.as_tensor(scene.light_rgb_3[:, None], dtype=torch.float32, device=light.device)
+    light_rgb = torch.as_tensor(scene.light_rgb_3[:, None], dtype=torch.float32, device=light.device)
+    colour = albedo * torch.stack(ft[TINT_:TINT_ + 3]) * light * light_rgb
+    if st.spec_k is not None:
+        _add_specular(scene, st, key32, p, d, n, colour, light_rgb)
     if n_sky == 0:
         return colour.reshape(3, h, w)
     # Sky: a colour that depends only on the ray direction (consistent across views).
@@ -119,6 +133,37 @@ def shade(scene: Scene, st: SceneTensors, bank: TextureBank, rays: Rays, world_T
     else:
         out = torch.where(sky, out, colour)
     return out.reshape(3, h, w)
+
+
+def _add_specular(scene: Scene, st: SceneTensors, key32: torch.Tensor, p: list[torch.Tensor], d: list[torch.Tensor],
+                  n: list[torch.Tensor], colour_3n: torch.Tensor, light_rgb_31: torch.Tensor) -> None:
+    """Add, in place, the glossy points' reflections: specular reflectance x the sum over the light, the
+    lamp and the environment lobes of strength x exp(sharpness x (cos(angle to the mirror ray) - 1))."""
+    spec = st.spec_k.index_select(0, key32)
+    sub = torch.nonzero(spec > 0)[:, 0]
+    if sub.numel() == 0:
+        return
+    spec, sharp = spec[sub], st.sharp_k.index_select(0, key32[sub])
+    ds, ns, ps = [c[sub] for c in d], [c[sub] for c in n], [c[sub] for c in p]
+    inv = torch.rsqrt(ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2])
+    v = [c * inv for c in ds]
+    two_vn = 2.0 * (v[0] * ns[0] + v[1] * ns[1] + v[2] * ns[2])
+    r = [v[k] - two_vn * ns[k] for k in range(3)]  # the mirror ray
+
+    def lobe(w: list, strength: torch.Tensor | float) -> torch.Tensor:
+        cos = r[0] * w[0] + r[1] * w[1] + r[2] * w[2]
+        return torch.exp(sharp * (cos - 1.0)) * strength
+
+    L = scene.light_dir_3.tolist()
+    total = lobe(L, scene.diffuse)
+    for w, a in zip(scene.env_dir_j3.tolist(), scene.env_amp_j.tolist()):
+        total = total + lobe(w, a)
+    if scene.lamp_power > 0:
+        to_lamp = [float(scene.lamp_3[k]) - ps[k] for k in range(3)]
+        dist2 = to_lamp[0] * to_lamp[0] + to_lamp[1] * to_lamp[1] + to_lamp[2] * to_lamp[2]
+        inv_d = torch.rsqrt(dist2)
+        total = total + lobe([c * inv_d for c in to_lamp], scene.lamp_power / (1.0 + dist2))
+    colour_3n[:, sub] += light_rgb_31 * (spec * total)
 
 
 def _shade_curved(kind: int, st: SceneTensors, sid: torch.Tensor, p: list[torch.Tensor], sub: torch.Tensor,
