@@ -45,7 +45,10 @@ class HybridTier:
     None: no fill. `lr_px`: with the fill and one measurement frame, that view is estimated as the
     reference is, and the pixels whose round trip through its estimate misses by more than lr_px
     pixels count as unseen too (`occlusion.inconsistent`, a left-right check: twice the work for
-    one-frame inputs); None: no check."""
+    one-frame inputs); None: no check. `far_band`: last, the network's value is kept wherever the
+    result's inverse depth is below (1 - far_band) x the network's (`refine.far_guarded`: more than
+    1 / (1 - far_band) times farther than the network says, as matches of reflections behind glossy
+    surfaces are); None: no guard."""
 
     below: float
     window: int
@@ -58,6 +61,7 @@ class HybridTier:
     fill_tol: float | None = None
     fill_rank: int = 1
     lr_px: float | None = None
+    far_band: float | None = None
 
 
 # the hybrid's rule, tiers in order (the first whose `below` the residual is under); chosen on
@@ -65,9 +69,11 @@ class HybridTier:
 # +-15 planes at half the size, then +-3 at 320x256, over contrast-normalised images, with labels
 # between planes that are more than 3 px apart in the images (wide baselines), then the pixels no
 # measurement frame sees (z-buffer tolerance 1 %; with one measurement frame also those failing a
-# 1 px left-right check) filled from the second-farthest of 8 paths
+# 1 px left-right check) filled from the second-farthest of 8 paths; last, the network's estimate
+# kept where the result is more than 10 times farther than it says (far_band 0.9: matches of
+# reflections behind glossy surfaces; benchmarks/far_guard.py)
 HYBRID_RULE = (HybridTier(float("inf"), 3, 8.0, None, cost="contrast", coarse=15, sub_px=3.0, fill_tol=0.01,
-                          fill_rank=1, lr_px=1.0),)
+                          fill_rank=1, lr_px=1.0, far_band=0.9),)
 HYBRID_COSTS = ("ad", "contrast")
 CONTRAST_SPREAD = 1.0  # the penalty scale of the "contrast" cost: locally normalised images have unit contrast
 HYBRID_CLEAN = (HYBRID_RULE[0].window, HYBRID_RULE[0].p2)  # (window, P2) of the cleanest images
@@ -161,7 +167,8 @@ class Hybrid(Network):
     labels before labels are added between planes (`HybridTier.sub_px`; None: the tier's, 0: never);
     fill: the tolerance of the fill of unseen pixels (`HybridTier.fill_tol`; None: the tier's,
     False: no fill); lr_px: the left-right check's tolerance for one-frame inputs
-    (`HybridTier.lr_px`; None: the tier's, 0: none)."""
+    (`HybridTier.lr_px`; None: the tier's, 0: none); far_band: the far guard (`HybridTier.far_band`;
+    None: the tier's, 0: none)."""
 
     window: int | None = None
     p2: float | None = None
@@ -173,12 +180,14 @@ class Hybrid(Network):
     sub_px: float | None = None
     fill: float | bool | None = None
     lr_px: float | None = None
+    far_band: float | None = None
     name: ClassVar[str] = "hybrid"
     refines: ClassVar[bool] = True
     options: ClassVar[dict[str, str]] = {"hybrid_window": "window", "hybrid_p2": "p2", "hybrid_size": "size",
                                          "hybrid_band": "band", "sgm_p1": "p1", "hybrid_cost": "cost",
                                          "hybrid_coarse": "coarse", "hybrid_sub_px": "sub_px",
-                                         "hybrid_fill": "fill", "hybrid_lr_px": "lr_px"}
+                                         "hybrid_fill": "fill", "hybrid_lr_px": "lr_px",
+                                         "hybrid_far_band": "far_band"}
 
     def __post_init__(self) -> None:
         if self.window is not None and (int(self.window) != self.window or self.window < 0):
@@ -203,6 +212,9 @@ class Hybrid(Network):
         if self.lr_px is not None and (isinstance(self.lr_px, (str, bool)) or not (np.isfinite(self.lr_px)
                                                                                  and self.lr_px >= 0)):
             raise MvdepthError(f"hybrid left-right tolerance must be finite and >= 0 pixels (0: none), got {self.lr_px!r}")
+        if self.far_band is not None and (isinstance(self.far_band, (str, bool)) or not (
+                np.isfinite(self.far_band) and 0 <= self.far_band < 1)):
+            raise MvdepthError(f"hybrid far band must be in [0, 1) (0: none), got {self.far_band!r}")
         size = (int(self.size[0]), int(self.size[1]))
         if min(size) < 1:
             raise MvdepthError(f"hybrid size must be positive, got {self.size}")
@@ -213,14 +225,16 @@ class Hybrid(Network):
         self.sub_px = None if self.sub_px is None else float(self.sub_px)
         self.fill = self.fill if self.fill is None or self.fill is False else float(self.fill)
         self.lr_px = None if self.lr_px is None else float(self.lr_px)
+        self.far_band = None if self.far_band is None else float(self.far_band)
         self.band = self.band if self.band is None or self.band == "auto" else float(self.band)
         self.size = size
 
     def tier(self, residual: float) -> HybridTier:
         """The tier of `HYBRID_RULE` for an image whose network cost volume has this residual
         (`classical.hybrid_statistics`), with `window` / `p1` / `p2` / `band` / `cost` / `coarse` /
-        `sub_px` / `fill` / `lr_px`, where given, instead (sub_px 0: None, no labels between planes;
-        fill False: fill_tol None, no fill; lr_px 0: None, no left-right check)."""
+        `sub_px` / `fill` / `lr_px` / `far_band`, where given, instead (sub_px 0: None, no labels between
+        planes; fill False: fill_tol None, no fill; lr_px 0: None, no left-right check; far_band 0:
+        None, no far guard)."""
         rule = next(t for t in HYBRID_RULE if residual < t.below)
         sub_px = rule.sub_px if self.sub_px is None else (self.sub_px or None)
         return HybridTier(rule.below, rule.window if self.window is None else self.window,
@@ -228,7 +242,8 @@ class Hybrid(Network):
                           rule.p1 if self.p1 is None else self.p1, rule.cost if self.cost is None else self.cost,
                           rule.coarse if self.coarse is None else self.coarse, sub_px,
                           rule.fill_tol if self.fill is None else (None if self.fill is False else self.fill),
-                          rule.fill_rank, rule.lr_px if self.lr_px is None else (self.lr_px or None))
+                          rule.fill_rank, rule.lr_px if self.lr_px is None else (self.lr_px or None),
+                          rule.far_band if self.far_band is None else (self.far_band or None))
 
     def choice(self, residual: float) -> tuple[int, float]:
         """(window in planes, P2 factor) of `tier` (window 0: no refinement)."""
@@ -244,7 +259,8 @@ class Hybrid(Network):
         than the tier's sub_px in the images; then, where the tier has a fill_tol, the pixels no
         measurement image sees (`occlusion.unseen`; with one measurement image and the tier's lr_px,
         also those failing the left-right check, `occlusion.inconsistent`) filled from the background
-        (`occlusion.fill_from_background`)."""
+        (`occlusion.fill_from_background`); last, with the tier's far_band, the prior kept where the
+        result is far behind it (`refine.far_guarded`)."""
         from . import classical  # noqa: PLC0415
 
         w, h = self.size
@@ -261,10 +277,21 @@ class Hybrid(Network):
         if tier.window == 0:  # no window: the prior as it is
             return prior
         out, homs = self._refined(predictor, rgbs, Ks, poses, prior, spread, tier, threads)
-        if tier.fill_tol is None:
+        if tier.fill_tol is not None:
+            out = self._filled(predictor, rgbs, Ks, poses, out, homs, tier, threads)
+        if tier.far_band is None:
             return out
+        from . import refine  # noqa: PLC0415
+
+        return refine.far_guarded(out, prior, tier.far_band)
+
+    def _filled(self, predictor: Predictor, rgbs: Sequence[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
+                out: np.ndarray, homs: list[np.ndarray], tier: HybridTier, threads: int | None) -> np.ndarray:
+        """`out` (at `size`) with the pixels no measurement image sees (and, with one measurement
+        image and the tier's lr_px, those failing the left-right check) filled from the background."""
         from . import occlusion  # noqa: PLC0415
 
+        w, h = self.size
         unseen = occlusion.unseen(out, predictor.inv_depths, homs, [(h, w)] * len(homs), tier.fill_tol, threads)
         if tier.lr_px is not None and len(rgbs) == 2:
             # one measurement view: it is estimated as the reference is, and the pixels whose round
@@ -306,7 +333,7 @@ class Hybrid(Network):
     def info(self) -> dict[str, Any]:
         tiers = [{"below_residual": t.below if np.isfinite(t.below) else None, "window": t.window, "p1": t.p1,
                   "p2": t.p2, "band": t.band, "cost": t.cost, "coarse": t.coarse, "sub_px": t.sub_px,
-                  "fill_tol": t.fill_tol, "fill_rank": t.fill_rank, "lr_px": t.lr_px}
+                  "fill_tol": t.fill_tol, "fill_rank": t.fill_rank, "lr_px": t.lr_px, "far_band": t.far_band}
                  for t in HYBRID_RULE]
         rule = {"tiers": tiers, "clean": tiers[0], "noisy": tiers[-1], "clean_below_residual": HYBRID_RULE[0].below,
                 "band": self.band}
@@ -318,7 +345,8 @@ class Hybrid(Network):
                 "hybrid_coarse": "auto" if self.coarse is None else self.coarse,
                 "hybrid_sub_px": "auto" if self.sub_px is None else self.sub_px,
                 "hybrid_fill": "auto" if self.fill is None else ("off" if self.fill is False else self.fill),
-                "hybrid_lr_px": "auto" if self.lr_px is None else self.lr_px}
+                "hybrid_lr_px": "auto" if self.lr_px is None else self.lr_px,
+                "hybrid_far_band": "auto" if self.far_band is None else self.far_band}
 
 
 @dataclass

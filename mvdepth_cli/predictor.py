@@ -76,6 +76,8 @@ class Predictor:
     rule's, 0: never), hybrid_fill (the tolerance of the fill of pixels no measurement image sees,
     `occlusion.fill_unseen`; None: the rule's, False: no fill), hybrid_lr_px (the tolerance, px, of
     the left-right check for one measurement image, `occlusion.inconsistent`; None: the rule's, 0: none),
+    hybrid_far_band (the network's estimate kept where the result's inverse depth is below 1 -
+    far_band times it, `refine.far_guarded`; None: the rule's, 0: none),
     sgm_p1 (also the hybrid's P1; for it None, the default: the rule's), sgm_p2, sgm_cost ("ad" | "contrast"), box (see
     `methods`); those of other methods are checked, unused.
     precision: fp32 | bf16 | fp16 for the network, int8 (a CPU only: the network quantized and run by

@@ -221,6 +221,17 @@ def _banded(inv_p: np.ndarray, prior_p: np.ndarray, band: float | None) -> np.nd
     return np.where(inside, inv_p, prior_p).astype(np.float32)
 
 
+def far_guarded(inv_hw: np.ndarray, prior_inv_hw: np.ndarray, far_band: float) -> np.ndarray:
+    """inv where its inverse depth is at least (1 - far_band) x the prior's, else the prior (float32,
+    1/m): a refinement may move the estimate nearer or farther, but not to more than 1 / (1 -
+    far_band) times the prior's depth. far_band in [0, 1)."""
+    if not (np.isfinite(far_band) and 0.0 <= far_band < 1.0):
+        raise ValueError(f"far_band must be in [0, 1), got {far_band}")
+    inv = np.asarray(inv_hw, np.float32)
+    prior = np.asarray(prior_inv_hw, np.float32)
+    return np.where(inv < np.float32(1.0 - far_band) * prior, prior, inv).astype(np.float32, copy=False)
+
+
 def hybrid_refine(ref_hw3: np.ndarray, meas_list_hw3: Sequence[np.ndarray], homs_list_d33: Sequence[np.ndarray],
                   inv_depths_d: np.ndarray, prior_inv_hw: np.ndarray, spread: float, window: int = 3,
                   p1_factor: float = 2.0, p2_factor: float = 32.0, paths: int = 8, band: float | None = None,

@@ -4,11 +4,12 @@ network where the images carry no information, better than an untrained network 
 The closed forms of its parts are in test_refine.py."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from conftest import plane_scene
-from mvdepth_cli import classical, geometry, occlusion
+from mvdepth_cli import classical, geometry, occlusion, refine
 from mvdepth_cli.methods import HYBRID_RULE
 from mvdepth_cli.predictor import METHODS, Predictor
 
@@ -40,7 +41,7 @@ def test_hybrid_is_a_predictor_method_and_deterministic(tiny_weights) -> None:
 def test_hybrid_spanning_every_plane_equals_sgm_with_its_penalties(tiny_weights) -> None:
     scene = plane_scene(2.0, height=64, width=96)
     kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-              hybrid_window=63, hybrid_band=None, hybrid_cost="ad")
+              hybrid_window=63, hybrid_band=None, hybrid_cost="ad", hybrid_far_band=0)
     hybrid = Predictor(hybrid_p2=32.0, hybrid_fill=False, **kw)
     ref_norm, cost = hybrid.cost_volume(*scene)
     s = classical.hybrid_spread(np.ascontiguousarray(cost))
@@ -56,10 +57,15 @@ def test_hybrid_spanning_every_plane_equals_sgm_with_its_penalties(tiny_weights)
     assert not np.array_equal(filled, expected)  # the plane scene's borders leave the measurement images
     np.testing.assert_allclose(Predictor(hybrid_p2=32.0, **kw).predict(*scene), filled, rtol=1e-5, atol=1e-6)
     # a P1 given (or a tier's) is the one the refinement uses
-    low = Predictor(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
-                    hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5, hybrid_cost="ad", hybrid_fill=False)
+    low = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1,
+               hybrid_window=63, hybrid_p2=4.0, hybrid_band=None, sgm_p1=0.5, hybrid_cost="ad", hybrid_fill=False)
     expected = classical.winner_take_all(classical.sgm_aggregate(full, 0.5 * s, 4.0 * s, threads=1), PLANES)
-    np.testing.assert_allclose(low.predict(*scene), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(Predictor(hybrid_far_band=0, **low).predict(*scene), expected, rtol=1e-5, atol=1e-6)
+    # and with the rule's far guard: that, with the network's estimate where it is 10 x farther
+    prior = cv2.resize(np.asarray(hybrid.infer(ref_norm, cost), np.float32), (96, 64), interpolation=cv2.INTER_LINEAR)
+    guarded = refine.far_guarded(expected, prior, tier.far_band)
+    assert tier.far_band == 0.9 and not np.array_equal(guarded, expected)  # SGM puts some pixels at 50 m
+    np.testing.assert_allclose(Predictor(**low).predict(*scene), guarded, rtol=1e-5, atol=1e-6)
 
 
 def test_hybrid_over_contrast_spanning_every_plane_is_sgm_over_the_contrast_images(tiny_weights) -> None:
@@ -258,7 +264,6 @@ def _square_before_wall(height: int = 64, width: int = 96, baseline_m: float = 0
     """A textured square at 1 m in front of a textured wall at 3 m, seen by a reference camera and
     one camera baseline_m to its right (ray-cast, so the wall behind the square is hidden there)
     -> (ref_rgb, [meas_rgb], K, world_T_ref, [world_T_meas], true inverse depth of the reference)."""
-    import cv2
 
     from conftest import textured_image
 
@@ -308,3 +313,28 @@ def test_hybrid_fills_the_wall_hidden_behind_a_square_from_the_wall(tiny_weights
     assert within["off"][0] < 0.8 and within["fill"][0] > within["off"][0] + 0.05, within
     assert within["auto"][0] > 0.95, within  # the left-right check finds the fattened square too
     assert all(seen > 0.9 for _, seen in within.values()), within
+
+
+def test_hybrid_far_guard_is_the_last_step(tiny_weights) -> None:
+    """hybrid_far_band b: the method's output is its unguarded output with the network's (bilinearly
+    upsampled) estimate wherever that output is below (1 - b) x it; 0: none, None: the rule's."""
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import Hybrid
+
+    for bad in (-0.5, 1.0, float("inf"), "x", True):
+        with pytest.raises(MvdepthError, match="far band"):
+            Hybrid(far_band=bad)
+    assert Hybrid(far_band=0.5).tier(0.0).far_band == 0.5 and Hybrid(far_band=0).tier(0.0).far_band is None
+    assert Hybrid().tier(0.0).far_band == HYBRID_RULE[0].far_band
+    assert Hybrid(far_band=0.5).info()["hybrid_far_band"] == 0.5 and Hybrid().info()["hybrid_far_band"] == "auto"
+    assert [t["far_band"] for t in Hybrid().info()["hybrid_rule"]["tiers"]] == [t.far_band for t in HYBRID_RULE]
+    scene = plane_scene(2.0, height=64, width=96)
+    kw = dict(weights=tiny_weights, method="hybrid", net_size=(96, 64), hybrid_size=(96, 64), threads=1)
+    plain, guarded = Predictor(hybrid_far_band=0, **kw), Predictor(hybrid_far_band=0.3, **kw)
+    ref_norm, cost = plain.cost_volume(*scene)
+    prior = cv2.resize(np.asarray(plain.infer(ref_norm, cost), np.float32), (96, 64), interpolation=cv2.INTER_LINEAR)
+    out = plain.predict(*scene)
+    expected = refine.far_guarded(out, prior, 0.3)
+    assert 0 < np.mean(expected != out) < 0.1  # the random network is near; the plane at 2 m lies behind it
+    np.testing.assert_allclose(guarded.predict(*scene), expected, rtol=1e-6)
+    assert np.all(guarded.predict(*scene) >= 0.7 * prior * (1 - 1e-6))

@@ -276,3 +276,17 @@ def test_labels_between_planes_find_a_plane_between_two_planes_far_apart_in_the_
             np.testing.assert_array_equal(out, refine.hybrid_refine(imgs[0], imgs[1:], homs, PLANES, prior, 0.25,
                                                                     window=3, threads=1))
     assert err[1.0] < 0.005 < 0.02 < err[None]
+
+
+def test_far_guard_keeps_the_prior_only_where_the_result_is_far_behind_it() -> None:
+    """far_band 0.8: the result stands down to 0.2 x the prior's inverse depth (5 x its depth), nearer
+    and a little farther are kept; anything farther takes the prior; bad bands are refused."""
+    prior = np.full((2, 3), 0.5, np.float32)
+    inv = np.array([[0.5, 2.0, 0.1], [0.0999, 0.3, 0.01]], np.float32)
+    out = refine.far_guarded(inv, prior, 0.8)
+    np.testing.assert_array_equal(out, np.array([[0.5, 2.0, 0.1], [0.5, 0.3, 0.5]], np.float32))
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(refine.far_guarded(inv, prior, 0.0), np.maximum(inv, prior))
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="far_band"):
+            refine.far_guarded(inv, prior, bad)

@@ -220,3 +220,53 @@ def test_texture_bank_lookup_at_texel_centres() -> None:
     out = bank.sample(tex[:1], s[1:2] + 0.5 / TEX_SIZE, t[1:2], torch.zeros(1))
     expected = (level0[:, 0, 9, 5] + level0[:, 0, 9, 6]) / 2
     torch.testing.assert_close(out[:, 0], expected, atol=1e-6, rtol=0)
+
+
+def test_gloss_reflects_an_environment_lobe_by_the_mirror_law() -> None:
+    """A camera 1 m above the floor looking straight down; only the floor is glossy (reflectance 0.5,
+    sharpness 50) and the one light is an environment lobe straight up: each floor pixel gains
+    0.5 x amplitude x exp(50 (cos(mirror ray, up) - 1)), where cos = 1 / |K^-1 [u, v, 1]|."""
+    from mvdepth_cli.synthetic.shading import SceneTensors, shade
+
+    L = np.array([4.0, 6.0, 3.0])
+    scene = _room(L)
+    scene.diffuse, scene.ambient, scene.lamp_power = 0.0, 0.5, 0.0
+    K = np.array([[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]])
+    rays = make_rays(K, H, W, "cpu")
+    world_T_cam = np.eye(4)
+    world_T_cam[:3, :3] = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # x right, y -y, z down
+    world_T_cam[:3, 3] = [2.0, 3.0, 1.0]
+    t, key = cast(scene, rays, world_T_cam)
+    assert torch.all(key == 4 * (FACES + 1))  # the floor everywhere
+    bank = TextureBank(seed=0)
+    matte = shade(scene, SceneTensors.from_scene(scene, "cpu"), bank, rays, world_T_cam, t, key)
+    scene.spec_s, scene.sharp_s = np.array([0, 0, 0, 0, 0.5, 0]), np.full(6, 50.0)
+    scene.env_dir_j3, scene.env_amp_j = np.array([[0.0, 0.0, 1.0]]), np.array([2.0])
+    st = SceneTensors.from_scene(scene, "cpu")
+    glossy = shade(scene, st, bank, rays, world_T_cam, t, key)
+    x, y = np.meshgrid((np.arange(W) - K[0, 2]) / K[0, 0], (np.arange(H) - K[1, 2]) / K[1, 1])
+    cos = 1.0 / np.sqrt(x * x + y * y + 1.0)
+    expected = 0.5 * 2.0 * np.exp(50.0 * (cos - 1.0))
+    for c in range(3):
+        np.testing.assert_allclose((glossy - matte)[c].numpy(), expected * scene.light_rgb_3[c], atol=1e-5)
+    assert SceneTensors.from_scene(_room(L), "cpu").spec_k is None  # matte scenes skip it
+
+
+def test_gloss_changes_colours_only() -> None:
+    """gloss > 0 keeps the seed's scene, cameras and depth, and changes colours on some pixels only;
+    gloss 0 is the matte generator; the gloss share is checked."""
+    matte, glossy = SceneGenerator(height=H, width=W, clean=True), SceneGenerator(height=H, width=W, clean=True, gloss=1.0)
+    changed = 0
+    for seed in range(6):
+        a, b = matte.sample(seed), glossy.sample(seed)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+        np.testing.assert_array_equal(a.K, b.K)
+        for Ta, Tb in zip([a.world_T_ref, *a.world_T_meas], [b.world_T_ref, *b.world_T_meas]):
+            np.testing.assert_array_equal(Ta, Tb)
+        changed += int(np.any(a.ref_rgb != b.ref_rgb))
+        np.testing.assert_array_equal(SceneGenerator(height=H, width=W, clean=True, gloss=0.0).sample(seed).ref_rgb,
+                                      a.ref_rgb)
+    assert changed >= 4
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="gloss"):
+            SceneGenerator(gloss=bad)
