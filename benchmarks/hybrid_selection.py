@@ -46,7 +46,7 @@ from mvdepth_cli.methods import CONTRAST_SPREAD, HYBRID_RULE, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.training import augment
 from mvdepth_cli.predictor import Predictor
-from mvdepth_cli.synthetic import WIDE_BASELINE_SCALE, SceneGenerator
+from mvdepth_cli.synthetic import GLOSSY_SURFACES, WIDE_BASELINE_SCALE, SceneGenerator
 
 FIRST_SEED = 30_000_000
 # (window, P1, P2, band); windows of at most +-7 planes: a wider one costs the clean image's frame
@@ -116,7 +116,7 @@ BASELINE_SUFFIXES = {WIDE_BASELINE: WIDE_BASELINE_SCALE, VERY_WIDE_BASELINE: VER
 # a kind's marker (before any "+pose" and "-1") for GLOSS_SHARE of the surfaces glossy
 # (`SceneGenerator(gloss=...)`: view-dependent reflections of lights and bright environment lobes)
 GLOSS = "-gloss"
-GLOSS_SHARE = 0.5
+GLOSS_SHARE = GLOSSY_SURFACES
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
               "clean-1-wide", "ordinary-vwide", "clean-1-vwide", "ordinary-gloss", "clean-gloss", "light-gloss",
               "ordinary-gloss+pose", "clean-gloss-1")  # --kinds may add them

@@ -193,3 +193,37 @@ def test_wide_share_of_a_synthetic_source_gives_three_times_the_baselines_of_the
         SyntheticSource(48, 64, wide_share=-0.1)
     with pytest.raises(ValueError, match="baseline_scale"):
         SceneGenerator(height=48, width=64, baseline_scale=0.0)
+
+
+def test_gloss_share_of_a_synthetic_source_makes_the_same_scenes_glossy(tmp_path) -> None:
+    """`gloss_share` (train --synthetic-gloss): its own seeded draw per index; a glossy index keeps the
+    index's cameras and depth, and only its colours change; the run's config.json records it and a
+    resumed run keeps it."""
+    import json
+
+    from mvdepth_cli.cli import cli
+
+    src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), gloss_share=0.5)
+    flags = [src.is_glossy(i) for i in range(400)]
+    assert 0.4 < np.mean(flags) < 0.6 and flags == [src.is_glossy(i) for i in range(400)]
+    assert flags != [src.is_clean(i) for i in range(400)] and flags != [src.is_wide(i) for i in range(400)]
+    plain = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1))
+    changed = 0
+    for i in [k for k, f in enumerate(flags) if f][:5]:
+        a, b = plain(i), src(i)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+        np.testing.assert_array_equal(a.world_T_meas[0], b.world_T_meas[0])
+        changed += int(not np.array_equal(a.ref_rgb, b.ref_rgb))
+    assert changed >= 3
+    i = flags.index(False)
+    np.testing.assert_array_equal(plain(i).ref_rgb, src(i).ref_rgb)  # a matte index is the plain sample
+    with pytest.raises(ValueError, match="gloss_share"):
+        SyntheticSource(48, 64, gloss_share=1.5)
+    out = tmp_path / "run"
+    args = ["train", "--synthetic", "40", "--out", str(out), "--batch-size", "2", "--width", "0.0625", "--size",
+            "64x64", "--workers", "0", "--val-every", "2", "--val-max", "2", "--checkpoint-every", "2", "--quiet",
+            "--synthetic-gloss", "0.5"]
+    assert CliRunner().invoke(cli, [*args, "--iterations", "2"]).exit_code == 0
+    assert json.loads((out / "config.json").read_text())["synthetic_gloss"] == 0.5
+    r = CliRunner().invoke(cli, [*args[:-2], "--synthetic-gloss", "0.2", "--iterations", "3", "--resume"])
+    assert r.exit_code != 0 and "--synthetic-gloss 0.2 (the run has 0.5)" in r.output

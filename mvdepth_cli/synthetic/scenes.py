@@ -13,6 +13,7 @@ import numpy as np
 from mvdepth_cli.synthetic.textures import TextureBank
 
 KIND_ROOM, KIND_GROUND, KIND_BOX, KIND_CYL, KIND_SPHERE = 0, 1, 2, 3, 4
+GLOSSY_SURFACES = 0.5  # the share of surfaces `add_gloss` makes glossy in a "glossy" sample (training, benchmarks)
 
 
 @dataclass

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 
 from ..synthetic.cameras import WIDE_BASELINE_SCALE
+from ..synthetic.scenes import GLOSSY_SURFACES
 from .data import PosedSample
 
 SYNTHETIC_VAL_SEED_OFFSET = 1_000_000_000
@@ -18,14 +19,16 @@ class SyntheticSource:
     augmentation: the samples that teach the network to use a precise cost volume. `wide_share`:
     the share of indices (another seeded draw) whose measurement frames have `wide_scale` x the
     baselines (WIDE_BASELINE_SCALE by default: several pixels of image motion between neighbouring
-    planes, as stereo rigs and long lenses give). The generators are built lazily so the object
-    pickles cheaply into data-loader workers.
+    planes, as stereo rigs and long lenses give). `gloss_share`: the share of indices (a third draw)
+    whose scenes have GLOSSY_SURFACES of their surfaces glossy (`SceneGenerator(gloss=...)`:
+    reflections that match behind the surface); the scene, cameras and depth stay the index's. The
+    generators are built lazily so the object pickles cheaply into data-loader workers.
     """
 
     def __init__(self, height: int, width: int, seed_offset: int = 0, n_meas: tuple[int, int] = (1, 3),
                  aspect_stretch: tuple[float, float] = (0.95, 1.25), clean_share: float = 0.0,
-                 wide_share: float = 0.0, wide_scale: float = WIDE_BASELINE_SCALE) -> None:
-        for name, share in (("clean_share", clean_share), ("wide_share", wide_share)):
+                 wide_share: float = 0.0, wide_scale: float = WIDE_BASELINE_SCALE, gloss_share: float = 0.0) -> None:
+        for name, share in (("clean_share", clean_share), ("wide_share", wide_share), ("gloss_share", gloss_share)):
             if not 0.0 <= share <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {share}")
         if not (np.isfinite(wide_scale) and wide_scale > 0):
@@ -33,7 +36,8 @@ class SyntheticSource:
         self.wide_scale = float(wide_scale)
         self.height, self.width, self.seed_offset, self.n_meas = height, width, seed_offset, n_meas
         self.aspect_stretch, self.clean_share, self.wide_share = aspect_stretch, clean_share, wide_share
-        self._gens: dict[tuple[bool, bool], object] = {}
+        self.gloss_share = gloss_share
+        self._gens: dict[tuple[bool, bool, bool], object] = {}
 
     def is_clean(self, index: int) -> bool:
         """Whether sample `index` is rendered clean (fixed by the index and the share)."""
@@ -45,17 +49,23 @@ class SyntheticSource:
         return self.wide_share > 0 and \
             float(np.random.default_rng([self.seed_offset + index, 103]).random()) < self.wide_share
 
+    def is_glossy(self, index: int) -> bool:
+        """Whether sample `index` has glossy surfaces (fixed by the index and the share)."""
+        return self.gloss_share > 0 and \
+            float(np.random.default_rng([self.seed_offset + index, 105]).random()) < self.gloss_share
+
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_gens": {}}
 
     def __call__(self, index: int) -> PosedSample:
-        clean, wide = self.is_clean(index), self.is_wide(index)
-        if (clean, wide) not in self._gens:
+        key = clean, wide, glossy = self.is_clean(index), self.is_wide(index), self.is_glossy(index)
+        if key not in self._gens:
             from ..synthetic import SceneGenerator
 
-            self._gens[clean, wide] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas,
-                                                     clean=clean, baseline_scale=self.wide_scale if wide else 1.0)
-        s = self._gens[clean, wide].sample(self.seed_offset + index)
+            self._gens[key] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas, clean=clean,
+                                             baseline_scale=self.wide_scale if wide else 1.0,
+                                             gloss=GLOSSY_SURFACES if glossy else 0.0)
+        s = self._gens[key].sample(self.seed_offset + index)
         sample = PosedSample(s.ref_rgb, list(s.meas_rgbs), s.K, [s.K] * len(s.meas_rgbs), s.world_T_ref,
                              list(s.world_T_meas), s.depth_m, clean)
         stretch = float(np.random.default_rng([self.seed_offset + index, 99]).uniform(*self.aspect_stretch))
