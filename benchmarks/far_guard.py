@@ -3,10 +3,12 @@
 
 The rule, its candidates and kinds are read from `benchmarks/results/far_guard_rule.json` (written
 and committed before anything was scored). Per scene (seeds 20,000,000 on, as
-`synthetic_accuracy.py`; 320x256, the shipped weights), the shipped hybrid runs once, and each
+`synthetic_accuracy.py`; 320x256, `--weights`, by default the shipped ones), the hybrid without a
+far guard (`hybrid_far_band=0`: the rule before it, "shipped" in the table) runs once, and each
 candidate is that output with the network's estimate kept where the result's inverse depth is
 below (1 - far_band) x it (`refine.far_guarded`): exactly what `Predictor(hybrid_far_band=...)`
-returns at 320x256, which the first `--check` scenes of every kind assert. Prints the table and
+returns at 320x256, which the first `--check` scenes of every kind assert. The recorded run
+(`results/far_guard.json`) had stage 5's weights, shipped until stage 11 replaced them. Prints the table and
 the decision, writes JSON. The real data of shared/data chooses nothing.
 
     python benchmarks/far_guard.py [--scenes 60] [--check 2] [--json out.json]
@@ -33,10 +35,11 @@ RULE = Path(__file__).parent / "results" / "far_guard_rule.json"
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp")
 
 
-def score(kinds: list[str], candidates: list[float], n: int, check: int) -> dict[str, dict[str, dict[str, float]]]:
-    """{kind: {"shipped" | "network" | "far=B": mean metrics}} over n scenes a kind."""
-    shipped = Predictor(method="hybrid")
-    checked = {b: Predictor(method="hybrid", hybrid_far_band=b) for b in candidates}
+def score(kinds: list[str], candidates: list[float], n: int, check: int,
+          weights: Path | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """{kind: {"shipped" (no far guard) | "network" | "far=B": mean metrics}} over n scenes a kind."""
+    shipped = Predictor(method="hybrid", weights=weights, hybrid_far_band=0)
+    checked = {b: Predictor(method="hybrid", weights=weights, hybrid_far_band=b) for b in candidates}
     out = {}
     for kind in kinds:
         gen = kind_generator(kind)
@@ -100,6 +103,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=60)
     parser.add_argument("--check", type=int, default=2, help="scenes a kind checked against the method itself")
+    parser.add_argument("--weights", type=Path, default=None, help="the hybrid's weights (default: the shipped ones)")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -108,7 +112,7 @@ def main() -> None:
     rule = json.loads(RULE.read_text())
     kinds = rule["kinds_of_the_rule"] + rule["gloss_kinds"]
     t0 = time.perf_counter()
-    table = score(kinds, rule["candidates"], args.scenes, args.check)
+    table = score(kinds, rule["candidates"], args.scenes, args.check, args.weights)
     verdicts, chosen = decide(table, rule)
     names = list(table[kinds[0]])
     print(f"{'':10s} " + " ".join(f"{k[:16]:>22s}" for k in kinds))
