@@ -113,10 +113,9 @@ WIDE_BASELINE = "-wide"  # a kind's suffix for baselines x WIDE_BASELINE_SCALE (
 VERY_WIDE_BASELINE = "-vwide"
 VERY_WIDE_SCALE = 6.0
 BASELINE_SUFFIXES = {WIDE_BASELINE: WIDE_BASELINE_SCALE, VERY_WIDE_BASELINE: VERY_WIDE_SCALE}  # suffix -> factor
-# a kind's marker (before any "+pose" and "-1") for GLOSS_SHARE of the surfaces glossy
+# a kind's marker (before any "+pose" and "-1") for GLOSSY_SURFACES of the surfaces glossy
 # (`SceneGenerator(gloss=...)`: view-dependent reflections of lights and bright environment lobes)
 GLOSS = "-gloss"
-GLOSS_SHARE = GLOSSY_SURFACES
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
               "clean-1-wide", "ordinary-vwide", "clean-1-vwide", "ordinary-gloss", "clean-gloss", "light-gloss",
               "ordinary-gloss+pose", "clean-gloss-1")  # --kinds may add them
@@ -146,7 +145,7 @@ WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (
 
 def kind_generator(kind: str) -> SceneGenerator:
     """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames, baselines and gloss."""
-    gloss = GLOSS_SHARE if GLOSS in kind else 0.0
+    gloss = GLOSSY_SURFACES if GLOSS in kind else 0.0
     kind = kind.replace(GLOSS, "")
     suffix = next((s for s in BASELINE_SUFFIXES if kind.endswith(s)), "")
     n_meas = 1 if kind.removesuffix(suffix).endswith(ONE_FRAME) else 2

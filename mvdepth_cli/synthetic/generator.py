@@ -54,10 +54,10 @@ class SceneGenerator:
     (noise sigmas, blur sigma, vignetting, the between-frame gain ratios in log) for photometry
     between the two; 1 = ordinary, and `clean` wins over it. `baseline_scale` multiplies the
     measurement frames' baselines (3: a wide-baseline rig, several pixels of image motion between
-    neighbouring planes, as in stereo benchmarks). `gloss` in [0, 1] makes about that share of the surfaces glossy
-(`scenes.add_gloss`: view-dependent reflections of the lights and of bright environment lobes),
-drawn from a second generator of the seed, so that everything else stays the seed's sample; 0 (the
-default) renders matte surfaces only, as before. The texture bank is built once from
+    neighbouring planes, as in stereo benchmarks). `gloss` in [0, 1] makes about that share of the
+    surfaces glossy (`scenes.add_gloss`: view-dependent reflections of the lights and of bright
+    environment lobes), drawn from a second generator of the seed, so that everything else stays the
+    seed's sample; 0 (the default) renders matte surfaces only, as before. The texture bank is built once from
     `texture_seed`; a sample depends only on (seed, settings, device).
     """
 

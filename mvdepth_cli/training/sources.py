@@ -39,20 +39,21 @@ class SyntheticSource:
         self.gloss_share = gloss_share
         self._gens: dict[tuple[bool, bool, bool], object] = {}
 
+    def _drawn(self, index: int, stream: int, share: float) -> bool:
+        """A seeded draw of sample `index` (its own `stream` per property) below `share`."""
+        return share > 0 and float(np.random.default_rng([self.seed_offset + index, stream]).random()) < share
+
     def is_clean(self, index: int) -> bool:
         """Whether sample `index` is rendered clean (fixed by the index and the share)."""
-        return self.clean_share > 0 and \
-            float(np.random.default_rng([self.seed_offset + index, 101]).random()) < self.clean_share
+        return self._drawn(index, 101, self.clean_share)
 
     def is_wide(self, index: int) -> bool:
         """Whether sample `index` has the wide baselines (fixed by the index and the share)."""
-        return self.wide_share > 0 and \
-            float(np.random.default_rng([self.seed_offset + index, 103]).random()) < self.wide_share
+        return self._drawn(index, 103, self.wide_share)
 
     def is_glossy(self, index: int) -> bool:
         """Whether sample `index` has glossy surfaces (fixed by the index and the share)."""
-        return self.gloss_share > 0 and \
-            float(np.random.default_rng([self.seed_offset + index, 105]).random()) < self.gloss_share
+        return self._drawn(index, 105, self.gloss_share)
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_gens": {}}
