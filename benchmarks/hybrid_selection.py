@@ -46,7 +46,7 @@ from mvdepth_cli.methods import CONTRAST_SPREAD, HYBRID_RULE, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.training import augment
 from mvdepth_cli.predictor import Predictor
-from mvdepth_cli.synthetic import GLOSSY_SURFACES, WIDE_BASELINE_SCALE, SceneGenerator
+from mvdepth_cli.synthetic import GLOSSY_SURFACES, HANDHELD_JPEG, HANDHELD_MOTION_PX, WIDE_BASELINE_SCALE, SceneGenerator
 
 FIRST_SEED = 30_000_000
 # (window, P1, P2, band); windows of at most +-7 planes: a wider one costs the clean image's frame
@@ -116,9 +116,14 @@ BASELINE_SUFFIXES = {WIDE_BASELINE: WIDE_BASELINE_SCALE, VERY_WIDE_BASELINE: VER
 # a kind's marker (before any "+pose" and "-1") for GLOSSY_SURFACES of the surfaces glossy
 # (`SceneGenerator(gloss=...)`: view-dependent reflections of lights and bright environment lobes)
 GLOSS = "-gloss"
+# a kind's marker (before any "+pose" and "-1") for handheld capture: every frame with a motion
+# streak of up to HANDHELD_MOTION_PX pixels at 320x256 in a direction of its own and stored as JPEG
+# of a quality in HANDHELD_JPEG (`SceneGenerator(motion_px=..., jpeg=...)`)
+MOTION = "-motion"
 MORE_KINDS = ("clean+pose3", "light+pose3", "ordinary-1", "clean-1", "light-1", "clean-wide", "ordinary-wide",
               "clean-1-wide", "ordinary-vwide", "clean-1-vwide", "ordinary-gloss", "clean-gloss", "light-gloss",
-              "ordinary-gloss+pose", "clean-gloss-1")  # --kinds may add them
+              "ordinary-gloss+pose", "clean-gloss-1", "ordinary-motion", "light-motion", "ordinary-motion+pose",
+              "ordinary-motion-1", "light-motion-gloss")  # --kinds may add them
 LIGHT_SENSOR = 0.2  # `SceneGenerator(sensor=...)` of the light kind: its median residual ~0.25, between the others
 # degrees of rotation, metres of translation per axis (one sigma): a good SLAM / VIO system's
 # errors ("+pose") and three times those ("+pose3": a weaker one, or a headset's tracking)
@@ -144,14 +149,18 @@ WHOLE_METHODS: dict[str, Predictor] = {}  # candidates run as the whole method (
 
 
 def kind_generator(kind: str) -> SceneGenerator:
-    """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames, baselines and gloss."""
+    """The 320x256 generator of a kind (`KINDS`, `MORE_KINDS`): its sensor, frames, baselines, gloss
+    and handheld motion."""
     gloss = GLOSSY_SURFACES if GLOSS in kind else 0.0
-    kind = kind.replace(GLOSS, "")
+    handheld = MOTION in kind
+    kind = kind.replace(GLOSS, "").replace(MOTION, "")
     suffix = next((s for s in BASELINE_SUFFIXES if kind.endswith(s)), "")
     n_meas = 1 if kind.removesuffix(suffix).endswith(ONE_FRAME) else 2
     return SceneGenerator(height=256, width=320, n_meas=(n_meas, n_meas), clean=kind.startswith("clean"),
                           sensor=LIGHT_SENSOR if kind.startswith("light") else 1.0,
-                          baseline_scale=BASELINE_SUFFIXES.get(suffix, 1.0), gloss=gloss)
+                          baseline_scale=BASELINE_SUFFIXES.get(suffix, 1.0), gloss=gloss,
+                          motion_px=HANDHELD_MOTION_PX if handheld else 0.0,
+                          jpeg=HANDHELD_JPEG if handheld else None)
 
 
 def kind_sample(kind: str, gen: SceneGenerator, seed: int) -> tuple[Any, list[np.ndarray]]:

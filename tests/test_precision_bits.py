@@ -227,3 +227,40 @@ def test_gloss_share_of_a_synthetic_source_makes_the_same_scenes_glossy(tmp_path
     assert json.loads((out / "config.json").read_text())["synthetic_gloss"] == 0.5
     r = CliRunner().invoke(cli, [*args[:-2], "--synthetic-gloss", "0.2", "--iterations", "3", "--resume"])
     assert r.exit_code != 0 and "--synthetic-gloss 0.2 (the run has 0.5)" in r.output
+
+
+def test_motion_share_of_a_synthetic_source_renders_the_same_scenes_handheld(tmp_path) -> None:
+    """`motion_share` (train --synthetic-motion): its own seeded draw per index, never a clean one;
+    a handheld index keeps the index's cameras and depth, only its colours change; the streak
+    scales with the image width; config.json records the share and a resumed run keeps it."""
+    import json
+
+    from mvdepth_cli.cli import cli
+    from mvdepth_cli.synthetic import HANDHELD_MOTION_PX
+
+    src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), clean_share=0.3, motion_share=0.5)
+    flags = [src.is_handheld(i) for i in range(400)]
+    clean = [src.is_clean(i) for i in range(400)]
+    assert 0.3 < np.mean(flags) < 0.45 and flags == [src.is_handheld(i) for i in range(400)]
+    assert not any(f and c for f, c in zip(flags, clean))
+    plain = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), clean_share=0.3)
+    for i in [k for k, f in enumerate(flags) if f][:3]:
+        a, b = plain(i), src(i)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+        np.testing.assert_array_equal(a.world_T_meas[0], b.world_T_meas[0])
+        assert not np.array_equal(a.ref_rgb, b.ref_rgb)
+    i = flags.index(False)
+    np.testing.assert_array_equal(plain(i).ref_rgb, src(i).ref_rgb)
+    gen = next(g for (c, w, gl, hand), g in src._gens.items() if hand)
+    assert gen.motion_px == pytest.approx(HANDHELD_MOTION_PX * 64 / 320) and gen.jpeg is not None
+    with pytest.raises(ValueError, match="motion_share"):
+        SyntheticSource(48, 64, motion_share=-0.5)
+    out = tmp_path / "run"
+    args = ["train", "--synthetic", "40", "--out", str(out), "--batch-size", "2", "--width", "0.0625", "--size",
+            "64x64", "--workers", "0", "--val-every", "2", "--val-max", "2", "--checkpoint-every", "2", "--quiet",
+            "--synthetic-motion", "0.5"]
+    assert CliRunner().invoke(cli, [*args, "--iterations", "2"]).exit_code == 0
+    assert json.loads((out / "config.json").read_text())["synthetic_motion"] == 0.5
+    r = CliRunner().invoke(cli, [*args[:-2], "--synthetic-motion", "0.2", "--iterations", "3", "--resume"])
+    assert r.exit_code != 0 and "--synthetic-motion 0.2 (the run has 0.5)" in r.output
+    assert CliRunner().invoke(cli, [*args[:-2], "--iterations", "3", "--resume"]).exit_code == 0

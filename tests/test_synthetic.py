@@ -1,13 +1,15 @@
 """Tests of the procedural scene generator: determinism, ranges, and multi-view consistency."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
 from mvdepth_cli import geometry
-from mvdepth_cli.synthetic import SceneGenerator, SyntheticSample
+from mvdepth_cli.synthetic import SceneGenerator, SyntheticSample, generator
 from mvdepth_cli.synthetic.cameras import look_at, rotation_angle_deg
 from mvdepth_cli.synthetic.render import FACES, cast, make_rays, rays_through
 from mvdepth_cli.synthetic.scenes import KIND_ROOM, KIND_SPHERE, Scene, rot_z
@@ -270,3 +272,64 @@ def test_gloss_changes_colours_only() -> None:
     for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match="gloss"):
             SceneGenerator(gloss=bad)
+
+
+@pytest.mark.parametrize("length,angle", [(4.0, 0.0), (3.0, np.pi / 2), (6.5, 0.7)])
+def test_motion_kernel_is_a_centred_streak_of_its_length(length: float, angle: float) -> None:
+    """Sum 1, centred, along the streak the variance of N evenly spaced points over [-L/2, L/2]
+    (L^2/12 (N+1)/(N-1)) plus at most the bilinear splat's 1/4 px^2; across it the splat's only."""
+    k = generator.motion_kernel(length, angle).astype(np.float64)
+    r = k.shape[0] // 2
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    along, across = xx * np.cos(angle) + yy * np.sin(angle), -xx * np.sin(angle) + yy * np.cos(angle)
+    n = max(9, int(np.ceil(4 * length)) + 1)
+    points_var = length**2 / 12 * (n + 1) / (n - 1)
+    assert k.sum() == pytest.approx(1.0, abs=1e-6)
+    assert (k * xx).sum() == pytest.approx(0.0, abs=1e-6) and (k * yy).sum() == pytest.approx(0.0, abs=1e-6)
+    assert points_var <= (k * along**2).sum() <= points_var + 0.25 + 1e-6
+    assert (k * across**2).sum() <= 0.25 + 1e-6
+    assert generator.motion_kernel(0.3, 0.0) is None
+
+
+def test_motion_blur_smears_edges_along_the_streak_only() -> None:
+    """A vertical step edge under a horizontal streak of 4 px ramps over about 4 px; under a
+    vertical streak it stays a step (away from the borders)."""
+    img = torch.zeros(3, 16, 32)
+    img[:, :, 16:] = 1.0
+    p = generator._Photometric(np.ones(3), 0.0, 0.0, 0.0, 0.5)
+    vig = torch.ones(16, 32)
+    gen_ = torch.Generator().manual_seed(0)
+    across = generator._expose(img, 1.0, replace(p, motion_k=generator.motion_kernel(4.0, 0.0)), vig, gen_)
+    along = generator._expose(img, 1.0, replace(p, motion_k=generator.motion_kernel(4.0, np.pi / 2)), vig, gen_)
+    row = across[8, :, 0].astype(float) / 255
+    ramp = np.flatnonzero((row > 0.02) & (row < 0.98))
+    assert 3 <= len(ramp) <= 5 and 13 <= ramp.mean() <= 16.5
+    np.testing.assert_array_equal(along[4:12, :, 0], (img[0, 4:12].numpy() * 255).astype(np.uint8))
+
+
+def test_handheld_motion_and_jpeg_change_colours_only() -> None:
+    """motion_px / jpeg keep the seed's scene, cameras and depth and change the images; clean wins
+    over them; bad values are refused."""
+    plain = SceneGenerator(height=H, width=W, n_meas=(2, 2))
+    handheld = SceneGenerator(height=H, width=W, n_meas=(2, 2), motion_px=4.0, jpeg=(70, 95))
+    for seed in range(3):
+        a, b = plain.sample(seed), handheld.sample(seed)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+        for Ta, Tb in zip([a.world_T_ref, *a.world_T_meas], [b.world_T_ref, *b.world_T_meas]):
+            np.testing.assert_array_equal(Ta, Tb)
+        assert np.abs(a.ref_rgb.astype(int) - b.ref_rgb).mean() > 0.5
+        np.testing.assert_array_equal(handheld.sample(seed).ref_rgb, b.ref_rgb)
+    clean = SceneGenerator(height=H, width=W, clean=True)
+    np.testing.assert_array_equal(clean.sample(1).ref_rgb,
+                                  SceneGenerator(height=H, width=W, clean=True, motion_px=4.0, jpeg=(70, 95)).sample(1).ref_rgb)
+    for kwargs in ({"motion_px": -1.0}, {"motion_px": float("nan")}, {"jpeg": (90, 80)}, {"jpeg": (0, 50)}):
+        with pytest.raises(ValueError, match="motion_px|jpeg"):
+            SceneGenerator(**kwargs)
+
+
+def test_jpeg_round_trip_is_close_and_lossy() -> None:
+    rng = np.random.default_rng(0)
+    smooth = cv2.GaussianBlur(rng.integers(0, 256, (48, 64, 3)).astype(np.uint8), (0, 0), 3)
+    out = generator._jpeg_round_trip(smooth, 80)
+    assert out.shape == smooth.shape and out.dtype == np.uint8
+    assert 0 < np.abs(out.astype(int) - smooth).mean() < 3

@@ -100,7 +100,8 @@ def check_before_writing(data: list[Path], synthetic: int, init: Path | None, ou
 KEPT_ON_RESUME = ("checkpoint_every", "val_every")
 FIXED_ON_RESUME = ("data", "synthetic", "batch_size", "lr", "planes", "width", "size", "val_fraction", "val_max",
                    "seed", "plateau_after", "patience", "synthetic_meas", "repeats", "synthetic_clean",
-                   "synthetic_wide", "synthetic_wide_scale", "synthetic_gloss", "cost_rank", "cost_images")
+                   "synthetic_wide", "synthetic_wide_scale", "synthetic_gloss", "synthetic_motion", "cost_rank",
+                   "cost_images")
 AUGMENT_FLAGS = {"no_photometric": "photometric", "no_depth_range": "depth_range", "no_flip": "flips",
                  "no_zoom": "zoom"}
 
@@ -209,6 +210,10 @@ def _range(value: str) -> tuple[int, int]:
 @click.option("--synthetic-gloss", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
               help="Share of generated samples with half their surfaces glossy (reflections of lights that match "
                    "behind the surface, as on cabinets and polished floors).")
+@click.option("--synthetic-motion", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
+              help="Share of generated samples rendered as a handheld camera records them: each frame with a "
+                   "motion streak of its own (up to 4 px per 320 px of width) and stored as JPEG (quality 70-95). "
+                   "Clean samples stay clean.")
 @click.option("--cost-rank", type=click.IntRange(min=1), default=None,
               help="Mix the cost volume's planes into this many channels (a 1x1 convolution) before the 7x7 entry "
                    "convolution: ~40 %% fewer FLOPs at 16. With --init of an unfactored checkpoint, starts from its "
@@ -230,8 +235,8 @@ def _range(value: str) -> tuple[int, int]:
 def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, overwrite, set_lr,
             val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
-            synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, cost_rank, cost_images, pose_noise,
-            no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
+            synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, synthetic_motion, cost_rank, cost_images,
+            pose_noise, no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
 
     Example: mvdepth train --synthetic 200000 --out runs/small --width 0.25 --size 160x128 --precision bf16
@@ -245,8 +250,8 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
         explicit = {name for name in names if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
         chosen = resume_options(out, given, explicit)
         data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
-            synthetic_meas, repeats, synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, cost_rank, \
-            cost_images, no_photometric, no_depth_range, no_flip, no_zoom, pose_noise, checkpoint_every, val_every = \
+            synthetic_meas, repeats, synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, \
+            synthetic_motion, cost_rank, cost_images, no_photometric, no_depth_range, no_flip, no_zoom, pose_noise, checkpoint_every, val_every = \
             (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
@@ -258,7 +263,8 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
                       seed=seed, checkpoint_every=checkpoint_every, val_every=val_every, plateau_after=plateau_after,
                       patience=patience, synthetic_meas=synthetic_meas, repeats=repeats,
                       synthetic_clean=synthetic_clean, synthetic_wide=synthetic_wide,
-                      synthetic_wide_scale=synthetic_wide_scale, synthetic_gloss=synthetic_gloss, cost_rank=cost_rank,
+                      synthetic_wide_scale=synthetic_wide_scale, synthetic_gloss=synthetic_gloss,
+                      synthetic_motion=synthetic_motion, cost_rank=cost_rank,
                       cost_images=cost_images,
                       augment=AugmentConfig(photometric=not no_photometric, depth_range=not no_depth_range,
                                             flips=not no_flip, zoom=not no_zoom, pose_noise=pose_noise),

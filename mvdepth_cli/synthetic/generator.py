@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -16,6 +17,12 @@ from mvdepth_cli.synthetic.textures import TextureBank
 OPEN_SCENE_SHARE = 0.15
 PROBE_W, PROBE_H = 32, 24
 GLOSS_STREAM = 0x61055  # the second key of the gloss draws' generator (seed, GLOSS_STREAM)
+MOTION_STREAM = 0x5E4C  # and of the motion blur and compression draws' (seed, MOTION_STREAM)
+# handheld capture (`motion_px`, `jpeg`): streaks of up to this many pixels per 320 pixels of image
+# width and JPEG of a quality in this range; a plausible range for a camera carried at walking
+# pace, not fitted to any data set
+HANDHELD_MOTION_PX = 4.0
+HANDHELD_JPEG = (70, 95)
 
 
 @dataclass
@@ -40,6 +47,8 @@ class _Photometric:
     read_noise: float
     shot_noise: float
     target_mean: float  # mean image level the auto exposure aims for (sample-level)
+    motion_k: np.ndarray | None = None  # (k, k) float32 streak kernel of the motion during the exposure, sum 1
+    jpeg_quality: int | None = None  # the frame stored as JPEG of this quality (and read back)
 
 
 class SceneGenerator:
@@ -57,14 +66,20 @@ class SceneGenerator:
     neighbouring planes, as in stereo benchmarks). `gloss` in [0, 1] makes about that share of the
     surfaces glossy (`scenes.add_gloss`: view-dependent reflections of the lights and of bright
     environment lobes), drawn from a second generator of the seed, so that everything else stays the
-    seed's sample; 0 (the default) renders matte surfaces only, as before. The texture bank is built once from
+    seed's sample; 0 (the default) renders matte surfaces only, as before. `motion_px` > 0 gives every
+    frame a straight motion streak of length uniform in [0, motion_px] pixels (at this image size) in
+    a direction of its own, as a handheld camera's frames have (each frame differently blurred), and
+    `jpeg` = (lowest, highest) quality stores every frame as JPEG of a quality drawn in that range;
+    both are drawn from a third generator of the seed, are applied by `sensor` as it is (not scaled)
+    and not at all by `clean`. The texture bank is built once from
     `texture_seed`; a sample depends only on (seed, settings, device).
     """
 
     def __init__(
         self, height: int = 256, width: int = 320, n_meas: tuple[int, int] = (1, 2), device: str = "cpu",
         supersample: int = 1, texture_seed: int = 0, meas_depth: bool = False, clean: bool = False,
-        sensor: float = 1.0, baseline_scale: float = 1.0, gloss: float = 0.0,
+        sensor: float = 1.0, baseline_scale: float = 1.0, gloss: float = 0.0, motion_px: float = 0.0,
+        jpeg: tuple[int, int] | None = None,
     ) -> None:
         if not (1 <= n_meas[0] <= n_meas[1]):
             raise ValueError(f"n_meas must be (min, max) with 1 <= min <= max, got {n_meas}")
@@ -76,7 +91,12 @@ class SceneGenerator:
             raise ValueError(f"baseline_scale must be finite and > 0, got {baseline_scale}")
         if not 0.0 <= gloss <= 1.0:
             raise ValueError(f"gloss must be in [0, 1], got {gloss}")
+        if not (np.isfinite(motion_px) and 0.0 <= motion_px <= 64.0):
+            raise ValueError(f"motion_px must be in [0, 64] pixels, got {motion_px}")
+        if jpeg is not None and not (1 <= jpeg[0] <= jpeg[1] <= 100):
+            raise ValueError(f"jpeg must be (lowest, highest) quality with 1 <= lowest <= highest <= 100, got {jpeg}")
         self.gloss = float(gloss)
+        self.motion_px, self.jpeg = float(motion_px), jpeg
         self.height, self.width, self.n_meas = height, width, n_meas
         self.device = torch.device(device)
         self.supersample = supersample
@@ -121,6 +141,8 @@ class SceneGenerator:
         elif self.sensor < 1.0:
             photo = [_weakened(p, photo[0].gain_3, self.sensor) for p in photo]
             vignette *= self.sensor
+        if not self.clean and (self.motion_px > 0 or self.jpeg is not None):
+            photo = _handheld(photo, np.random.default_rng([int(seed), MOTION_STREAM]), self.motion_px, self.jpeg)
 
         if self.gloss > 0:
             add_gloss(scene, np.random.default_rng([int(seed), GLOSS_STREAM]), self.gloss)
@@ -182,6 +204,43 @@ def _camera_response(rng: np.random.Generator, n_frames: int) -> list[_Photometr
     return out
 
 
+def motion_kernel(length_px: float, angle_rad: float) -> np.ndarray | None:
+    """(k, k) float32 kernel, sum 1, of a straight streak `length_px` long through the centre at
+    `angle_rad` (image x to the right, y down): the average of points spaced at most 1/4 px along
+    it, each splatted bilinearly. None below half a pixel (no visible blur)."""
+    if length_px < 0.5:
+        return None
+    half = int(np.ceil(length_px / 2)) + 1
+    k = np.zeros((2 * half + 1, 2 * half + 1), np.float64)
+    t = np.linspace(-length_px / 2, length_px / 2, max(9, int(np.ceil(4 * length_px)) + 1))
+    x, y = half + t * np.cos(angle_rad), half + t * np.sin(angle_rad)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(k, (y0 + dy, x0 + dx), w)
+    return (k / k.sum()).astype(np.float32)
+
+
+def _handheld(photo: list[_Photometric], rng: np.random.Generator, motion_px: float,
+              jpeg: tuple[int, int] | None) -> list[_Photometric]:
+    """`photo` with each frame's motion streak (length uniform in [0, motion_px], any direction) and
+    JPEG quality drawn from `rng`; both drawn whatever is used, so each is the seed's alone."""
+    out = []
+    for p in photo:
+        length, angle = float(rng.uniform(0.0, motion_px)), float(rng.uniform(0.0, np.pi))
+        quality = int(rng.integers(jpeg[0], jpeg[1] + 1)) if jpeg is not None else None
+        out.append(replace(p, motion_k=motion_kernel(length, angle) if motion_px > 0 else None, jpeg_quality=quality))
+    return out
+
+
+def _jpeg_round_trip(rgb_hw3: np.ndarray, quality: int) -> np.ndarray:
+    """uint8 RGB stored as JPEG of `quality` (OpenCV's default 4:2:0 chroma) and decoded again."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb_hw3, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("OpenCV could not encode a JPEG")
+    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
 def _weakened(p: _Photometric, ref_gain_3: np.ndarray, strength: float) -> _Photometric:
     """`p` with its noise and blur sigmas and its gain ratio to the reference (in log) scaled by `strength`."""
     gain_3 = ref_gain_3 * (p.gain_3 / ref_gain_3) ** strength
@@ -190,11 +249,16 @@ def _weakened(p: _Photometric, ref_gain_3: np.ndarray, strength: float) -> _Phot
 
 
 def _expose(radiance_3hw: torch.Tensor, exposure: float, p: _Photometric, vignette_hw: torch.Tensor, gen: torch.Generator) -> np.ndarray:
-    """Radiance -> uint8 (H, W, 3): exposure x white balance, vignetting, blur, shot + read noise, quantisation."""
+    """Radiance -> uint8 (H, W, 3): exposure x white balance, vignetting, motion streak, blur, shot +
+    read noise, quantisation, JPEG."""
     _, h, w = radiance_3hw.shape
     dev = radiance_3hw.device
     gain = torch.as_tensor(p.gain_3 * exposure, dtype=torch.float32, device=dev)[:, None, None]
     img = radiance_3hw * (vignette_hw * gain)
+    if p.motion_k is not None:  # on the light, before the sensor clips it; replicated borders
+        r = p.motion_k.shape[0] // 2
+        k = torch.as_tensor(p.motion_k, device=dev)[None, None].expand(3, 1, -1, -1)
+        img = F.conv2d(F.pad(img[None], (r, r, r, r), mode="replicate"), k, groups=3)[0]
     if p.blur_px > 0.2:  # separable 5-tap Gaussian, replicated borders
         k = np.exp(-0.5 * (np.arange(-2, 3) / p.blur_px) ** 2)
         k = (k / k.sum()).tolist()
@@ -205,4 +269,5 @@ def _expose(radiance_3hw: torch.Tensor, exposure: float, p: _Photometric, vignet
     img = img.clamp(0.0, 1.0)
     sigma = torch.sqrt(p.read_noise**2 + p.shot_noise**2 * img)
     img = img + sigma * torch.randn(img.shape, generator=gen, device=dev)
-    return (img.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).permute(1, 2, 0).contiguous().cpu().numpy()
+    rgb = (img.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).permute(1, 2, 0).contiguous().cpu().numpy()
+    return rgb if p.jpeg_quality is None else _jpeg_round_trip(rgb, p.jpeg_quality)

@@ -38,6 +38,7 @@ class TrainConfig:
     synthetic_wide: float = 0.0  # share of generated samples with synthetic_wide_scale x the baselines
     synthetic_wide_scale: float = WIDE_BASELINE_SCALE  # their baseline factor
     synthetic_gloss: float = 0.0  # share of generated samples with glossy surfaces (view-dependent reflections)
+    synthetic_motion: float = 0.0  # share of generated samples rendered handheld (motion streaks, JPEG)
     cost_rank: int | None = None  # MVDepthNet(cost_rank=): planes mixed into r channels before conv1
     cost_images: str | None = None  # ModelSettings.cost_images; None: the --init checkpoint's, else "raw"
     augment: AugmentConfig = field(default_factory=AugmentConfig)

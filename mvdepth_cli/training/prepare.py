@@ -54,11 +54,12 @@ def datasets(cfg: TrainConfig, settings: ModelSettings) -> tuple[SampleSet, Samp
     n_val = max(1, int(round(cfg.synthetic * cfg.val_fraction)))
     train = SampleSet(SyntheticSource(h, w, 0, cfg.synthetic_meas, clean_share=cfg.synthetic_clean,
                                       wide_share=cfg.synthetic_wide, wide_scale=cfg.synthetic_wide_scale,
-                                      gloss_share=cfg.synthetic_gloss),
+                                      gloss_share=cfg.synthetic_gloss, motion_share=cfg.synthetic_motion),
                       cfg.synthetic - n_val, scfg, cfg.seed, repeats=cfg.repeats)
     val = SampleSet(SyntheticSource(h, w, SYNTHETIC_VAL_SEED_OFFSET, cfg.synthetic_meas,
                                     clean_share=cfg.synthetic_clean, wide_share=cfg.synthetic_wide,
-                                    wide_scale=cfg.synthetic_wide_scale, gloss_share=cfg.synthetic_gloss),
+                                    wide_scale=cfg.synthetic_wide_scale, gloss_share=cfg.synthetic_gloss,
+                                    motion_share=cfg.synthetic_motion),
                     min(n_val, cfg.val_max),
                     scfg, cfg.seed, augment=False)
     return train, val

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 
 from ..synthetic.cameras import WIDE_BASELINE_SCALE
+from ..synthetic.generator import HANDHELD_JPEG, HANDHELD_MOTION_PX
 from ..synthetic.scenes import GLOSSY_SURFACES
 from .data import PosedSample
 
@@ -21,14 +22,19 @@ class SyntheticSource:
     baselines (WIDE_BASELINE_SCALE by default: several pixels of image motion between neighbouring
     planes, as stereo rigs and long lenses give). `gloss_share`: the share of indices (a third draw)
     whose scenes have GLOSSY_SURFACES of their surfaces glossy (`SceneGenerator(gloss=...)`:
-    reflections that match behind the surface); the scene, cameras and depth stay the index's. The
+    reflections that match behind the surface); the scene, cameras and depth stay the index's.
+    `motion_share`: the share of indices (a fourth draw) rendered as a handheld camera records them
+    (`SceneGenerator(motion_px=..., jpeg=...)`: each frame with a motion streak of up to
+    HANDHELD_MOTION_PX per 320 pixels of width, stored as JPEG); clean samples stay clean. The
     generators are built lazily so the object pickles cheaply into data-loader workers.
     """
 
     def __init__(self, height: int, width: int, seed_offset: int = 0, n_meas: tuple[int, int] = (1, 3),
                  aspect_stretch: tuple[float, float] = (0.95, 1.25), clean_share: float = 0.0,
-                 wide_share: float = 0.0, wide_scale: float = WIDE_BASELINE_SCALE, gloss_share: float = 0.0) -> None:
-        for name, share in (("clean_share", clean_share), ("wide_share", wide_share), ("gloss_share", gloss_share)):
+                 wide_share: float = 0.0, wide_scale: float = WIDE_BASELINE_SCALE, gloss_share: float = 0.0,
+                 motion_share: float = 0.0) -> None:
+        for name, share in (("clean_share", clean_share), ("wide_share", wide_share), ("gloss_share", gloss_share),
+                            ("motion_share", motion_share)):
             if not 0.0 <= share <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {share}")
         if not (np.isfinite(wide_scale) and wide_scale > 0):
@@ -36,8 +42,8 @@ class SyntheticSource:
         self.wide_scale = float(wide_scale)
         self.height, self.width, self.seed_offset, self.n_meas = height, width, seed_offset, n_meas
         self.aspect_stretch, self.clean_share, self.wide_share = aspect_stretch, clean_share, wide_share
-        self.gloss_share = gloss_share
-        self._gens: dict[tuple[bool, bool, bool], object] = {}
+        self.gloss_share, self.motion_share = gloss_share, motion_share
+        self._gens: dict[tuple[bool, bool, bool, bool], object] = {}
 
     def _drawn(self, index: int, stream: int, share: float) -> bool:
         """A seeded draw of sample `index` (its own `stream` per property) below `share`."""
@@ -55,17 +61,25 @@ class SyntheticSource:
         """Whether sample `index` has glossy surfaces (fixed by the index and the share)."""
         return self._drawn(index, 105, self.gloss_share)
 
+    def is_handheld(self, index: int) -> bool:
+        """Whether sample `index` is rendered with handheld motion blur and JPEG (fixed by the index
+        and the share; never a clean one)."""
+        return self._drawn(index, 107, self.motion_share) and not self.is_clean(index)
+
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_gens": {}}
 
     def __call__(self, index: int) -> PosedSample:
-        key = clean, wide, glossy = self.is_clean(index), self.is_wide(index), self.is_glossy(index)
+        key = clean, wide, glossy, handheld = (self.is_clean(index), self.is_wide(index), self.is_glossy(index),
+                                               self.is_handheld(index))
         if key not in self._gens:
             from ..synthetic import SceneGenerator
 
             self._gens[key] = SceneGenerator(height=self.height, width=self.width, n_meas=self.n_meas, clean=clean,
                                              baseline_scale=self.wide_scale if wide else 1.0,
-                                             gloss=GLOSSY_SURFACES if glossy else 0.0)
+                                             gloss=GLOSSY_SURFACES if glossy else 0.0,
+                                             motion_px=HANDHELD_MOTION_PX * self.width / 320 if handheld else 0.0,
+                                             jpeg=HANDHELD_JPEG if handheld else None)
         s = self._gens[key].sample(self.seed_offset + index)
         sample = PosedSample(s.ref_rgb, list(s.meas_rgbs), s.K, [s.K] * len(s.meas_rgbs), s.world_T_ref,
                              list(s.world_T_meas), s.depth_m, clean)
