@@ -4,8 +4,10 @@
 Data: the HoloLens and 7-Scenes sequences, the six Middlebury pairs of `middlebury-dev` (left
 reference, right measurement, per-image K), and two generated benchmarks of `--scenes` scenes from
 seeds no training run or model choice sees (40,000,000 on; 320x256, two measurement frames): the
-ordinary one (sensor noise, blur, vignetting, exposure changes as in training) and a clean one
-(the same scenes and cameras rendered without any of them: where SGM is at its best).
+ordinary one (sensor noise, blur, vignetting, exposure changes as in training), a clean one
+(the same scenes and cameras rendered without any of them: where SGM is at its best), and with
+`--generated` also a handheld one (the ordinary scenes with a motion streak per frame and JPEG:
+`SceneGenerator(motion_px=..., jpeg=...)`) and a glossy one (half the surfaces glossy).
 
 Rows: every method over the same cost volume (`--method network` with its own shipped weights,
 "prior": the network alone with the hybrid's weights, the hybrid, planesweep, SGM; the network in
@@ -16,7 +18,8 @@ and C.P. away from depth edges (more than 3 px from a ground-truth inverse-depth
 The real data is for measuring only: never train or tune on it.
 
     python benchmarks/accuracy.py [--data ../shared/data] [--weights W] [--authors opensource_model.pth.tar]
-                                  [--scenes 200] [--only NAME,...] [--json benchmarks/results/accuracy.json]
+                                  [--scenes 200] [--generated ordinary,clean,handheld,glossy] [--only NAME,...]
+                                  [--json benchmarks/results/accuracy.json]
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ import json
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +41,7 @@ from mvdepth_cli.geometry import make_K
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.protocol import ProtocolResult, View, evaluate_protocol, evaluate_views, score_frame
 from mvdepth_cli.metrics import mean_metrics
-from mvdepth_cli.synthetic import SceneGenerator
+from mvdepth_cli.synthetic import GLOSSY_SURFACES, HANDHELD_JPEG, HANDHELD_MOTION_PX, SceneGenerator
 
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "cp_off_edges", "abs_rel", "rmse", "delta1")
 # 7-Scenes colour is not registered to its depth camera (f = 585): photometric methods use f = 525,
@@ -56,8 +60,14 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def datasets(data: Path, n_scenes: int):
-    """(name, Sequence or list of View) for each data set present."""
+# the generated benchmarks: name -> SceneGenerator settings (320x256, two measurement frames)
+GENERATED = {"ordinary": {}, "clean": {"clean": True},
+             "handheld": {"motion_px": HANDHELD_MOTION_PX, "jpeg": HANDHELD_JPEG},
+             "glossy": {"gloss": GLOSSY_SURFACES}}
+
+
+def datasets(data: Path, n_scenes: int, generated: Sequence[str] = ("ordinary", "clean")):
+    """(name, Sequence or list of View) for each data set present, then the `generated` benchmarks."""
     holo = data / "hololens-000"
     if holo.exists():
         yield "hololens-000", open_sequence(holo)
@@ -71,16 +81,14 @@ def datasets(data: Path, n_scenes: int):
     if midd.exists():
         yield "middlebury-dev", [View(p.name, p.ref_rgb, [p.meas_rgb], [p.K_ref, p.K_meas], p.world_T_ref,
                                       [p.world_T_meas], p.depth_m) for p in read_pairs(midd)]
-    for clean in (False, True):
-        if n_scenes <= 0:
-            continue
-        gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), clean=clean)
+    for kind in generated if n_scenes > 0 else ():
+        gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), **GENERATED[kind])
         views = []
         for k in range(n_scenes):
             s = gen.sample(BENCHMARK_SEED + k)
             views.append(View(f"seed-{BENCHMARK_SEED + k}", s.ref_rgb, list(s.meas_rgbs), [s.K] * 3, s.world_T_ref,
                               list(s.world_T_meas), s.depth_m))
-        yield f"generated-{'clean' if clean else 'ordinary'}", views
+        yield f"generated-{kind}", views
 
 
 def median_oracle(views: list[View]) -> ProtocolResult:
@@ -115,6 +123,8 @@ def main() -> int:
                          "network alone with the hybrid's weights; add network-bf16 / hybrid-bf16 (slow where "
                          "bf16 is emulated), sgm-contrast (SGM over contrast-normalised images)")
     ap.add_argument("--scenes", type=int, default=200, help="generated scenes per generated benchmark (0: none)")
+    ap.add_argument("--generated", default="ordinary,clean",
+                    help=f"comma-separated generated benchmarks, of {', '.join(GENERATED)}")
     ap.add_argument("--only", default="", help="comma-separated data set names (prefixes) to run")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=here / "results" / "accuracy.json")
@@ -124,6 +134,9 @@ def main() -> int:
     if args.authors:
         methods.append("authors")
     only = [o for o in args.only.split(",") if o]
+    generated = [g for g in args.generated.split(",") if g]
+    if unknown := set(generated) - set(GENERATED):
+        ap.error(f"unknown generated benchmarks: {sorted(unknown)} (known: {', '.join(GENERATED)})")
     results: dict = {"machine": f"{cpu_name()}, {args.threads} threads, torch {torch.__version__}",
                      "date": time.strftime("%Y-%m-%d"), "weights": str(args.weights or "default"),
                      "generated_scenes": args.scenes, "generated_first_seed": BENCHMARK_SEED, "sequences": {}}
@@ -142,7 +155,7 @@ def main() -> int:
                                            precision="fp32" if cost or not variant else variant, **cost)
         return predictors[method]
 
-    for name, data in datasets(args.data, args.scenes):
+    for name, data in datasets(args.data, args.scenes, generated):
         if only and not any(name.startswith(o) for o in only):
             continue
         results["sequences"][name] = {}

@@ -438,6 +438,22 @@ def occlusion_options(method: str, occlusions: str = "auto") -> dict[str, Any]:
     return {"hybrid_lr_px": 0} if occlusions == "fill" else {"hybrid_fill": False}
 
 
+FAR_GUARDS = ("auto", "off")  # `--far-guard`: whether the hybrid keeps the network's value where it refines far behind it
+
+
+def far_guard_options(method: str, far_guard: str = "auto") -> dict[str, Any]:
+    """The `Predictor` keywords of `--far-guard`: "auto" (the rule's: the network's estimate kept
+    where the refined depth is more than 10 times farther, `refine.far_guarded`) or "off" (the
+    refinement as it is). Only the hybrid has it: a one-line error for another method."""
+    if far_guard not in FAR_GUARDS:
+        raise MvdepthError(f"--far-guard must be one of {', '.join(FAR_GUARDS)}, got {far_guard!r}")
+    if far_guard == "auto":
+        return {}
+    if method != "hybrid":
+        raise MvdepthError(f"--far-guard applies to the hybrid method, not to {method}")
+    return {"hybrid_far_band": 0}
+
+
 def cost_options(method: str, cost: str | None) -> dict[str, str]:
     """The `Predictor` keyword that sets what `method` matches (`--cost`): hybrid_cost for the
     hybrid, sgm_cost for SGM; none for None (the method's own). Other methods match nothing of

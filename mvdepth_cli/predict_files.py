@@ -16,7 +16,7 @@ from .depth_io import read_rgb
 from .errors import DepthPngRangeWarning, MvdepthError, MvdepthWarning, NoBaselineWarning, file_error
 from .outputs import FrameOutputs, ensure_out_dir, output_paths, png_range_note, write_frame_outputs
 from .parsers import pose_file_has_quaternions, read_intrinsics, read_poses
-from .methods import cost_options, occlusion_options
+from .methods import cost_options, far_guard_options, occlusion_options
 from .predictor import DEFAULT_METHOD, Predictor
 from .geometry import POSE_CONVENTIONS, POSE_DIRECTIONS, to_opencv_c2w
 from .sanity import (check_baseline, check_depth_range, check_overlap, check_parallax, check_pose_reading,
@@ -72,13 +72,14 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
                   weights: Path | None = None, device: str = "cpu", precision: str = "fp32", method: str = DEFAULT_METHOD,
                   depth_scale: float = 5000.0, predictor: Predictor | None = None, pose_convention: str = "opencv",
                   pose_direction: str = "c2w", min_confidence: float = 0.0, cost: str | None = None,
-                  occlusions: str = "auto") -> PredictResult:
+                  occlusions: str = "auto", far_guard: str = "auto") -> PredictResult:
     """Depth of image `ref` from the `meas` images; writes S.invdepth.exr, S.depth.png, S.preview.png,
     S.confidence.png in out_dir, and adds the reference's camera to out_dir's cameras.json and
     trajectory.txt (`cameras_io`). pose_convention / pose_direction: how the pose file holds its poses
     (`geometry.to_opencv_c2w`). min_confidence: depths of lower confidence are 0 (invalid) in the depth
     PNG (the EXR keeps them). occlusions: what the hybrid does with pixels no measurement image sees
-    (`methods.occlusion_options`)."""
+    (`methods.occlusion_options`); far_guard: whether it keeps the network's value where it refines
+    far behind it (`methods.far_guard_options`)."""
     if not meas:
         raise MvdepthError("give at least one measurement image after the reference image")
     if pose_convention not in POSE_CONVENTIONS or pose_direction not in POSE_DIRECTIONS:
@@ -90,7 +91,8 @@ def predict_files(ref: Path, meas: Sequence[Path], poses: Path, intrinsics: Sequ
     paths, images, Ks, world_T_cams, raw_poses = load_inputs(ref, meas, poses, intrinsics, pose_convention,
                                                              pose_direction)
     predictor = predictor or Predictor(weights=weights, device=device, precision=precision, method=method,
-                                       **cost_options(method, cost), **occlusion_options(method, occlusions))
+                                       **cost_options(method, cost), **occlusion_options(method, occlusions),
+                                       **far_guard_options(method, far_guard))
     s = predictor.settings
     sizes = [(img.shape[1], img.shape[0]) for img in images]
     fx_net = float(Ks[0][0, 0]) * predictor.net_width / sizes[0][0]

@@ -41,7 +41,7 @@ from .depth_io import ConversionWarning
 from .errors import DepthPngRangeWarning, MvdepthWarning, NoBaselineWarning
 from .geometry import to_opencv_c2w
 from .outputs import ensure_out_dir, folder_lock, png_range_note
-from .methods import cost_options, occlusion_options
+from .methods import cost_options, far_guard_options, occlusion_options
 from .predictor import Predictor
 from .sanity import check_pose_reading, check_sequence_overlap
 from .sequence_plan import (FRAMES_CSV, RUN_STATE, SUMMARY_JSON, TIMING_JSON, WORLD_PLY, Job, SequenceConfig,
@@ -102,7 +102,8 @@ def run_sequence(folder: str | Path, out_dir: str | Path, config: SequenceConfig
     _check_inputs(seq, raw_poses, plan, config)
     predictor = predictor or Predictor(weights=config.weights, device=config.device, precision=config.precision,
                                        method=config.method, **cost_options(config.method, config.cost),
-                                       **occlusion_options(config.method, config.occlusions))
+                                       **occlusion_options(config.method, config.occlusions),
+                                       **far_guard_options(config.method, config.far_guard))
     model = model_info(predictor)
     out = ensure_out_dir(Path(out_dir))
     with folder_lock(out):  # one run at a time writes into a folder (an OS lock: released on death)

@@ -32,7 +32,8 @@ class SequenceConfig:
     of the most recent ones a frame uses; every: process every N-th frame of the recording;
     weights / method / cost / device / precision: the predictor made when none is given (cost: what
     the hybrid or SGM matches, `methods.cost_options`; None: the method's own; occlusions: what the
-    hybrid does with pixels no measurement frame sees, `methods.occlusion_options`); resume: reuse
+    hybrid does with pixels no measurement frame sees, `methods.occlusion_options`; far_guard: whether
+    it keeps the network's value where it refines far behind it, `methods.far_guard_options`); resume: reuse
     frames whose files are complete; point_cloud: also S.points.ply and sequence.points.ply;
     depth_scale: depth PNG units per metre; progress: a progress bar; max_frames: stop, unfinished,
     before predicting frame max_frames + 1; workers: frames predicted at once (None:
@@ -49,6 +50,7 @@ class SequenceConfig:
     method: str = DEFAULT_METHOD
     cost: str | None = None
     occlusions: str = "auto"
+    far_guard: str = "auto"
     min_angle: float = 15.0
     min_baseline: float = 0.3
     measurements: int = 2

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from .errors import MvdepthError
 from .outputs import ensure_out_dir
-from .methods import cost_options, occlusion_options
+from .methods import cost_options, far_guard_options, occlusion_options
 from .predictor import Predictor
 from .sequence import SequenceResult, run_sequence
 from .sequence_plan import SUMMARY_JSON, SequenceConfig
@@ -116,7 +116,8 @@ def _predictor(config: SequenceConfig, launch: Launch) -> tuple[Predictor, Seque
         device = f"cuda:{launch.local_rank}"  # no CUDA: the predictor's one-line error
     predictor = Predictor(weights=config.weights, device=device, precision=config.precision, method=config.method,
                           **cost_options(config.method, config.cost),
-                          **occlusion_options(config.method, config.occlusions))
+                          **occlusion_options(config.method, config.occlusions),
+                          **far_guard_options(config.method, config.far_guard))
     if config.weights is None and predictor.weights_path is not None:  # a method that runs the network
         config = replace(config, weights=predictor.weights_path)
     return predictor, config, model_info(predictor)

@@ -203,6 +203,36 @@ def test_pose_conventions_are_converted_and_a_wrong_one_is_named(tmp_path, conve
         assert "match far better with the poses read as if --pose-direction w2c" in wrong.output, wrong.output
 
 
+def test_far_guard_option_switches_the_guard_and_is_refused_where_it_means_nothing(scene_paths, tmp_path, tiny_weights,
+                                                                                  monkeypatch):
+    """--far-guard auto (the default) runs `refine.far_guarded` with the rule's band, off does not;
+    another method than the hybrid refuses it with a one-line error and writes nothing."""
+    from mvdepth_cli import refine
+    from mvdepth_cli.methods import HYBRID_RULE
+
+    bands: list[float] = []
+    guarded = refine.far_guarded
+    monkeypatch.setattr(refine, "far_guarded", lambda out, prior, band: bands.append(band) or guarded(out, prior, band))
+    outs = {}
+    for mode in ("default", "auto", "off"):
+        extra = () if mode == "default" else ("--far-guard", mode)
+        result = _run(_args(scene_paths, tmp_path / mode, "--weights", str(tiny_weights), *extra))
+        assert result.exit_code == 0, result.output
+        outs[mode] = (tmp_path / mode / "ref.invdepth.exr").read_bytes()
+        assert bands == ([] if mode == "off" else [HYBRID_RULE[0].far_band]), mode
+        bands.clear()
+    assert outs["default"] == outs["auto"]
+    from mvdepth_cli.errors import MvdepthError
+    from mvdepth_cli.methods import far_guard_options
+
+    assert far_guard_options("hybrid", "off") == {"hybrid_far_band": 0} and far_guard_options("sgm") == {}
+    with pytest.raises(MvdepthError, match="--far-guard must be one of"):
+        far_guard_options("hybrid", "on")
+    bad = CliRunner().invoke(cli, _args(scene_paths, tmp_path / "bad", "--method", "network", "--far-guard", "off"))
+    assert_one_line_error(bad, "--far-guard applies to the hybrid method")
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
+
+
 def test_occlusions_option_sets_the_fill_and_is_refused_where_it_means_nothing(scene_paths, tmp_path, tiny_weights):
     outs = {}
     for mode in ("auto", "fill", "off"):

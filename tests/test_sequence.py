@@ -501,7 +501,7 @@ def test_summary_names_the_default_method_and_the_precision_chosen(reference) ->
 
     tiers = model["hybrid_rule"]["tiers"]
     assert [(t["window"], t["coarse"], t["cost"]) for t in tiers] == [(t.window, t.coarse, t.cost) for t in HYBRID_RULE]
-    assert model["hybrid_cost"] == "auto" and model["hybrid_coarse"] == "auto"
+    assert model["hybrid_cost"] == "auto" and model["hybrid_coarse"] == "auto" and model["hybrid_far_band"] == "auto"
     assert model["precision"] in ("fp32", "bf16") and model["precision_reason"].startswith("auto: ")
     assert model["mvdepth_version"] == __version__ and len(model["weights_sha256"]) == 16  # side by side
     from mvdepth_cli.checkpoint import DEFAULT_WEIGHTS, load_model
@@ -623,3 +623,6 @@ def test_cost_sets_what_sgm_matches_and_is_refused_where_it_means_nothing(hand_f
     assert_one_line_error(invoke("sequence", hand_folder, "--out", tmp_path / "bad2", "--method", "sgm",
                                  "--occlusions", "off"), "--occlusions applies to the hybrid method")
     assert not (tmp_path / "bad2" / "summary.json").exists()
+    assert_one_line_error(invoke("sequence", hand_folder, "--out", tmp_path / "bad3", "--method", "sgm",
+                                 "--far-guard", "off"), "--far-guard applies to the hybrid method")
+    assert not (tmp_path / "bad3" / "summary.json").exists()

@@ -33,6 +33,10 @@ from .pose_options import pose_options
               help="What the hybrid does with pixels no measurement image sees: auto fills them from the farther "
                    "surface beside them, with a left-right check where there is one measurement image (twice the "
                    "time there); fill: the fill without that check; off: neither.")
+@click.option("--far-guard", type=click.Choice(["auto", "off"]), default="auto", show_default=True,
+              help="Whether the hybrid keeps the network's estimate where its refinement lands more than 10 times "
+                   "farther (matches of reflections behind glossy surfaces): auto keeps it; off: the refinement "
+                   "as it is.")
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16", "int8"]), default="auto",
               show_default=True,
@@ -46,7 +50,7 @@ from .pose_options import pose_options
                    "the EXR keeps them.")
 @pose_options
 def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[str, ...], weights: Path | None,
-            out_dir: Path, method: str, cost: str | None, occlusions: str, device: str, precision: str,
+            out_dir: Path, method: str, cost: str | None, occlusions: str, far_guard: str, device: str, precision: str,
             depth_scale: float, min_confidence: float, pose_convention: str, pose_direction: str) -> None:
     """Depth map of REF from one or more MEAS images with known poses and intrinsics.
 
@@ -61,7 +65,8 @@ def command(ref: Path, meas: tuple[Path, ...], poses: Path, intrinsics: tuple[st
     result = predict_files(ref, list(meas), poses, list(intrinsics), out_dir, weights=weights, device=device,
                            precision=precision, method=method, depth_scale=depth_scale,
                            pose_convention=pose_convention, pose_direction=pose_direction,
-                           min_confidence=min_confidence, cost=cost, occlusions=occlusions)
+                           min_confidence=min_confidence, cost=cost, occlusions=occlusions,
+                           far_guard=far_guard)
     inv = result.inv_depth
     ok = inv[inv > 0]
     depth = f"median depth {1.0 / float(np.median(ok)):.2f} m" if ok.size else "no valid depth"

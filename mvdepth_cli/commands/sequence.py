@@ -45,6 +45,10 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="What the hybrid does with pixels no measurement frame sees: auto fills them from the farther "
                    "surface beside them, with a left-right check for frames with one measurement frame (twice the "
                    "time there); fill: the fill without that check; off: neither.")
+@click.option("--far-guard", type=click.Choice(["auto", "off"]), default="auto", show_default=True,
+              help="Whether the hybrid keeps the network's estimate where its refinement lands more than 10 times "
+                   "farther (matches of reflections behind glossy surfaces): auto keeps it; off: the refinement "
+                   "as it is.")
 @click.option("--min-angle", type=click.FloatRange(0, 180), default=15.0, show_default=True,
               help="View-angle change (degrees) that makes a new measurement frame.")
 @click.option("--min-baseline", type=click.FloatRange(min=0), default=0.3, show_default=True,
@@ -73,7 +77,8 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
 @click.option("--quiet", is_flag=True, help="No progress bar or notes.")
 @after_options
 def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: str, intrinsics: str | None,
-            weights: Path | None, method: str, cost: str | None, occlusions: str, min_angle: float, min_baseline: float,
+            weights: Path | None, method: str, cost: str | None, occlusions: str, far_guard: str,
+            min_angle: float, min_baseline: float,
             measurements: int, every: int,
             device: str, precision: str, no_resume: bool, point_cloud: bool, depth_scale: float, workers: int | None,
             quiet: bool, pose_convention: str, pose_direction: str, images: Path | None, scale: float | None,
@@ -111,7 +116,7 @@ def command(folders: tuple[Path, ...], out_dir: Path, recursive: bool, layout: s
             return
         run = functools.partial(run_sequence, folders[0], log=say, wrap_sink=live_sink(rerun))
     result = run(out_dir, format=layout, intrinsics=intrinsics, weights=weights, method=method, cost=cost,
-                 occlusions=occlusions,
+                 occlusions=occlusions, far_guard=far_guard,
                  min_angle=min_angle, min_baseline=min_baseline, measurements=measurements, every=every,
                  device=device, precision=precision, resume=not no_resume, point_cloud=point_cloud,
                  depth_scale=depth_scale, progress=not quiet,
