@@ -195,14 +195,26 @@ def test_wide_share_of_a_synthetic_source_gives_three_times_the_baselines_of_the
         SceneGenerator(height=48, width=64, baseline_scale=0.0)
 
 
-def test_gloss_share_of_a_synthetic_source_makes_the_same_scenes_glossy(tmp_path) -> None:
-    """`gloss_share` (train --synthetic-gloss): its own seeded draw per index; a glossy index keeps the
-    index's cameras and depth, and only its colours change; the run's config.json records it and a
-    resumed run keeps it."""
+def assert_a_run_keeps_its_share(out, flag: str) -> None:
+    """A tiny run with `flag` 0.5 records it in config.json; --resume refuses another value, naming
+    both, and goes on without the flag."""
     import json
 
     from mvdepth_cli.cli import cli
 
+    args = ["train", "--synthetic", "40", "--out", str(out), "--batch-size", "2", "--width", "0.0625", "--size",
+            "64x64", "--workers", "0", "--val-every", "2", "--val-max", "2", "--checkpoint-every", "2", "--quiet"]
+    assert CliRunner().invoke(cli, [*args, flag, "0.5", "--iterations", "2"]).exit_code == 0
+    assert json.loads((out / "config.json").read_text())[flag[2:].replace("-", "_")] == 0.5
+    r = CliRunner().invoke(cli, [*args, flag, "0.2", "--iterations", "3", "--resume"])
+    assert r.exit_code != 0 and f"{flag} 0.2 (the run has 0.5)" in r.output
+    assert CliRunner().invoke(cli, [*args, "--iterations", "3", "--resume"]).exit_code == 0
+
+
+def test_gloss_share_of_a_synthetic_source_makes_the_same_scenes_glossy(tmp_path) -> None:
+    """`gloss_share` (train --synthetic-gloss): its own seeded draw per index; a glossy index keeps the
+    index's cameras and depth, and only its colours change; the run's config.json records it and a
+    resumed run keeps it."""
     src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), gloss_share=0.5)
     flags = [src.is_glossy(i) for i in range(400)]
     assert 0.4 < np.mean(flags) < 0.6 and flags == [src.is_glossy(i) for i in range(400)]
@@ -219,23 +231,13 @@ def test_gloss_share_of_a_synthetic_source_makes_the_same_scenes_glossy(tmp_path
     np.testing.assert_array_equal(plain(i).ref_rgb, src(i).ref_rgb)  # a matte index is the plain sample
     with pytest.raises(ValueError, match="gloss_share"):
         SyntheticSource(48, 64, gloss_share=1.5)
-    out = tmp_path / "run"
-    args = ["train", "--synthetic", "40", "--out", str(out), "--batch-size", "2", "--width", "0.0625", "--size",
-            "64x64", "--workers", "0", "--val-every", "2", "--val-max", "2", "--checkpoint-every", "2", "--quiet",
-            "--synthetic-gloss", "0.5"]
-    assert CliRunner().invoke(cli, [*args, "--iterations", "2"]).exit_code == 0
-    assert json.loads((out / "config.json").read_text())["synthetic_gloss"] == 0.5
-    r = CliRunner().invoke(cli, [*args[:-2], "--synthetic-gloss", "0.2", "--iterations", "3", "--resume"])
-    assert r.exit_code != 0 and "--synthetic-gloss 0.2 (the run has 0.5)" in r.output
+    assert_a_run_keeps_its_share(tmp_path / "run", "--synthetic-gloss")
 
 
 def test_motion_share_of_a_synthetic_source_renders_the_same_scenes_handheld(tmp_path) -> None:
     """`motion_share` (train --synthetic-motion): its own seeded draw per index, never a clean one;
     a handheld index keeps the index's cameras and depth, only its colours change; the streak
     scales with the image width; config.json records the share and a resumed run keeps it."""
-    import json
-
-    from mvdepth_cli.cli import cli
     from mvdepth_cli.synthetic import HANDHELD_MOTION_PX
 
     src = SyntheticSource(48, 64, seed_offset=10_000_000, n_meas=(1, 1), clean_share=0.3, motion_share=0.5)
@@ -255,12 +257,4 @@ def test_motion_share_of_a_synthetic_source_renders_the_same_scenes_handheld(tmp
     assert gen.motion_px == pytest.approx(HANDHELD_MOTION_PX * 64 / 320) and gen.jpeg is not None
     with pytest.raises(ValueError, match="motion_share"):
         SyntheticSource(48, 64, motion_share=-0.5)
-    out = tmp_path / "run"
-    args = ["train", "--synthetic", "40", "--out", str(out), "--batch-size", "2", "--width", "0.0625", "--size",
-            "64x64", "--workers", "0", "--val-every", "2", "--val-max", "2", "--checkpoint-every", "2", "--quiet",
-            "--synthetic-motion", "0.5"]
-    assert CliRunner().invoke(cli, [*args, "--iterations", "2"]).exit_code == 0
-    assert json.loads((out / "config.json").read_text())["synthetic_motion"] == 0.5
-    r = CliRunner().invoke(cli, [*args[:-2], "--synthetic-motion", "0.2", "--iterations", "3", "--resume"])
-    assert r.exit_code != 0 and "--synthetic-motion 0.2 (the run has 0.5)" in r.output
-    assert CliRunner().invoke(cli, [*args[:-2], "--iterations", "3", "--resume"]).exit_code == 0
+    assert_a_run_keeps_its_share(tmp_path / "run", "--synthetic-motion")
