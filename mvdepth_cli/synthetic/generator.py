@@ -224,7 +224,8 @@ def motion_kernel(length_px: float, angle_rad: float) -> np.ndarray | None:
 def _handheld(photo: list[_Photometric], rng: np.random.Generator, motion_px: float,
               jpeg: tuple[int, int] | None) -> list[_Photometric]:
     """`photo` with each frame's motion streak (length uniform in [0, motion_px], any direction) and
-    JPEG quality drawn from `rng`; both drawn whatever is used, so each is the seed's alone."""
+    JPEG quality drawn from `rng` (per frame: the streak's length and direction, then the quality
+    where `jpeg` is given)."""
     out = []
     for p in photo:
         length, angle = float(rng.uniform(0.0, motion_px)), float(rng.uniform(0.0, np.pi))
