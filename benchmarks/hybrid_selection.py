@@ -46,7 +46,8 @@ from mvdepth_cli.methods import CONTRAST_SPREAD, HYBRID_RULE, matched_images
 from mvdepth_cli.metrics import depth_metrics
 from mvdepth_cli.training import augment
 from mvdepth_cli.predictor import Predictor
-from mvdepth_cli.synthetic import GLOSSY_SURFACES, HANDHELD_JPEG, HANDHELD_MOTION_PX, WIDE_BASELINE_SCALE, SceneGenerator
+from mvdepth_cli.synthetic import (GLOSSY_SURFACES, HANDHELD_JPEG, HANDHELD_MOTION_PX, WIDE_BASELINE_SCALE,
+                                   SceneGenerator)
 
 FIRST_SEED = 30_000_000
 # (window, P1, P2, band); windows of at most +-7 planes: a wider one costs the clean image's frame

@@ -438,7 +438,8 @@ def occlusion_options(method: str, occlusions: str = "auto") -> dict[str, Any]:
     return {"hybrid_lr_px": 0} if occlusions == "fill" else {"hybrid_fill": False}
 
 
-FAR_GUARDS = ("auto", "off")  # `--far-guard`: whether the hybrid keeps the network's value where it refines far behind it
+# `--far-guard`: whether the hybrid keeps the network's value where it refines far behind it
+FAR_GUARDS = ("auto", "off")
 
 
 def far_guard_options(method: str, far_guard: str = "auto") -> dict[str, Any]:

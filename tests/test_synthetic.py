@@ -320,8 +320,8 @@ def test_handheld_motion_and_jpeg_change_colours_only() -> None:
         assert np.abs(a.ref_rgb.astype(int) - b.ref_rgb).mean() > 0.5
         np.testing.assert_array_equal(handheld.sample(seed).ref_rgb, b.ref_rgb)
     clean = SceneGenerator(height=H, width=W, clean=True)
-    np.testing.assert_array_equal(clean.sample(1).ref_rgb,
-                                  SceneGenerator(height=H, width=W, clean=True, motion_px=4.0, jpeg=(70, 95)).sample(1).ref_rgb)
+    clean_handheld = SceneGenerator(height=H, width=W, clean=True, motion_px=4.0, jpeg=(70, 95))
+    np.testing.assert_array_equal(clean.sample(1).ref_rgb, clean_handheld.sample(1).ref_rgb)
     for kwargs in ({"motion_px": -1.0}, {"motion_px": float("nan")}, {"jpeg": (90, 80)}, {"jpeg": (0, 50)}):
         with pytest.raises(ValueError, match="motion_px|jpeg"):
             SceneGenerator(**kwargs)

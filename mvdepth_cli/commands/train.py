@@ -235,8 +235,8 @@ def _range(value: str) -> tuple[int, int]:
 def command(data, synthetic, out, iterations, batch_size, lr, planes, width, size, init, resume, overwrite, set_lr,
             val_fraction, val_max,
             precision, device, workers, seed, checkpoint_every, val_every, plateau_after, patience, synthetic_meas, repeats,
-            synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, synthetic_motion, cost_rank, cost_images,
-            pose_noise, no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
+            synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, synthetic_motion, cost_rank,
+            cost_images, pose_noise, no_photometric, no_depth_range, no_flip, no_zoom, quiet) -> None:
     """Train MVDepthNet with the paper's recipe (multi-scale L1 on inverse depth, geometric augmentation).
 
     Example: mvdepth train --synthetic 200000 --out runs/small --width 0.25 --size 160x128 --precision bf16
@@ -251,7 +251,8 @@ def command(data, synthetic, out, iterations, batch_size, lr, planes, width, siz
         chosen = resume_options(out, given, explicit)
         data, synthetic, batch_size, lr, planes, width, size, val_fraction, val_max, seed, plateau_after, patience, \
             synthetic_meas, repeats, synthetic_clean, synthetic_wide, synthetic_wide_scale, synthetic_gloss, \
-            synthetic_motion, cost_rank, cost_images, no_photometric, no_depth_range, no_flip, no_zoom, pose_noise, checkpoint_every, val_every = \
+            synthetic_motion, cost_rank, cost_images, no_photometric, no_depth_range, no_flip, no_zoom, pose_noise, \
+            checkpoint_every, val_every = \
             (chosen[name] for name in names)
     check_before_writing(list(data), synthetic, init, out, resume, planes, width, cost_rank, overwrite)
     if overwrite:
