@@ -41,7 +41,7 @@ from mvdepth_cli.geometry import make_K
 from mvdepth_cli.predictor import Predictor
 from mvdepth_cli.protocol import ProtocolResult, View, evaluate_protocol, evaluate_views, score_frame
 from mvdepth_cli.metrics import mean_metrics
-from mvdepth_cli.synthetic import GLOSSY_SURFACES, HANDHELD_JPEG, HANDHELD_MOTION_PX, SceneGenerator
+from hybrid_selection import kind_generator  # the scripts' folder is on sys.path
 
 KEYS = ("l1_rel", "l1_inv", "sc_inv", "cp", "cp_off_edges", "abs_rel", "rmse", "delta1")
 # 7-Scenes colour is not registered to its depth camera (f = 585): photometric methods use f = 525,
@@ -60,10 +60,9 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-# the generated benchmarks: name -> SceneGenerator settings (320x256, two measurement frames)
-GENERATED = {"ordinary": {}, "clean": {"clean": True},
-             "handheld": {"motion_px": HANDHELD_MOTION_PX, "jpeg": HANDHELD_JPEG},
-             "glossy": {"gloss": GLOSSY_SURFACES}}
+# the generated benchmarks: name -> the kind of `hybrid_selection.kind_generator` they render
+# (320x256, two measurement frames)
+GENERATED = {"ordinary": "ordinary", "clean": "clean", "handheld": "ordinary-motion", "glossy": "ordinary-gloss"}
 
 
 def datasets(data: Path, n_scenes: int, generated: Sequence[str] = ("ordinary", "clean")):
@@ -82,7 +81,7 @@ def datasets(data: Path, n_scenes: int, generated: Sequence[str] = ("ordinary", 
         yield "middlebury-dev", [View(p.name, p.ref_rgb, [p.meas_rgb], [p.K_ref, p.K_meas], p.world_T_ref,
                                       [p.world_T_meas], p.depth_m) for p in read_pairs(midd)]
     for kind in generated if n_scenes > 0 else ():
-        gen = SceneGenerator(height=256, width=320, n_meas=(2, 2), **GENERATED[kind])
+        gen = kind_generator(GENERATED[kind])
         views = []
         for k in range(n_scenes):
             s = gen.sample(BENCHMARK_SEED + k)

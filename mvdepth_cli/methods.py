@@ -421,7 +421,22 @@ def make_method(method: str | DepthMethod, **options: Any) -> DepthMethod:
     return built[method]
 
 
-OCCLUSIONS = ("auto", "fill", "off")  # `--occlusions`: what the hybrid does with the pixels no measurement frame sees
+# `--occlusions`: what the hybrid does with the pixels no measurement frame sees; each value but
+# "auto" (the rule's) and its `Predictor` keywords
+OCCLUSIONS: dict[str, dict[str, Any]] = {"fill": {"hybrid_lr_px": 0}, "off": {"hybrid_fill": False}}
+
+
+def _hybrid_option(flag: str, value: str, keywords: dict[str, dict[str, Any]], method: str) -> dict[str, Any]:
+    """The `Predictor` keywords of a hybrid-only option `flag` set to `value`: none for "auto" (the
+    rule's), else `keywords[value]`; a one-line error for an unknown value, and for another method
+    than the hybrid unless the value is "auto"."""
+    if value == "auto":
+        return {}
+    if value not in keywords:
+        raise MvdepthError(f"{flag} must be one of {', '.join(['auto', *keywords])}, got {value!r}")
+    if method != "hybrid":
+        raise MvdepthError(f"{flag} applies to the hybrid method, not to {method}")
+    return keywords[value]
 
 
 def occlusion_options(method: str, occlusions: str = "auto") -> dict[str, Any]:
@@ -429,30 +444,19 @@ def occlusion_options(method: str, occlusions: str = "auto") -> dict[str, Any]:
     sees filled from the background, with a left-right check where there is one measurement frame),
     "fill" (the fill without the check: it costs L1-rel on one-frame inputs, MODEL_CARD.md) or "off"
     (neither). Only the hybrid has them: a one-line error for another method."""
-    if occlusions not in OCCLUSIONS:
-        raise MvdepthError(f"--occlusions must be one of {', '.join(OCCLUSIONS)}, got {occlusions!r}")
-    if occlusions == "auto":
-        return {}
-    if method != "hybrid":
-        raise MvdepthError(f"--occlusions applies to the hybrid method, not to {method}")
-    return {"hybrid_lr_px": 0} if occlusions == "fill" else {"hybrid_fill": False}
+    return _hybrid_option("--occlusions", occlusions, OCCLUSIONS, method)
 
 
-# `--far-guard`: whether the hybrid keeps the network's value where it refines far behind it
-FAR_GUARDS = ("auto", "off")
+# `--far-guard`: whether the hybrid keeps the network's value where it refines far behind it; each
+# value but "auto" (the rule's: it does) and its `Predictor` keywords
+FAR_GUARDS: dict[str, dict[str, Any]] = {"off": {"hybrid_far_band": 0}}
 
 
 def far_guard_options(method: str, far_guard: str = "auto") -> dict[str, Any]:
     """The `Predictor` keywords of `--far-guard`: "auto" (the rule's: the network's estimate kept
     where the refined depth is more than 10 times farther, `refine.far_guarded`) or "off" (the
     refinement as it is). Only the hybrid has it: a one-line error for another method."""
-    if far_guard not in FAR_GUARDS:
-        raise MvdepthError(f"--far-guard must be one of {', '.join(FAR_GUARDS)}, got {far_guard!r}")
-    if far_guard == "auto":
-        return {}
-    if method != "hybrid":
-        raise MvdepthError(f"--far-guard applies to the hybrid method, not to {method}")
-    return {"hybrid_far_band": 0}
+    return _hybrid_option("--far-guard", far_guard, FAR_GUARDS, method)
 
 
 def cost_options(method: str, cost: str | None) -> dict[str, str]:

@@ -7,6 +7,7 @@ import click
 import numpy as np
 
 from ..predictor import DEFAULT_METHOD, METHODS
+from .hybrid_options import far_guard_option
 from .pose_options import pose_options
 
 
@@ -33,10 +34,7 @@ from .pose_options import pose_options
               help="What the hybrid does with pixels no measurement image sees: auto fills them from the farther "
                    "surface beside them, with a left-right check where there is one measurement image (twice the "
                    "time there); fill: the fill without that check; off: neither.")
-@click.option("--far-guard", type=click.Choice(["auto", "off"]), default="auto", show_default=True,
-              help="Whether the hybrid keeps the network's estimate where its refinement lands more than 10 times "
-                   "farther (matches of reflections behind glossy surfaces): auto keeps it; off: the refinement "
-                   "as it is.")
+@far_guard_option
 @click.option("--device", default="cpu", show_default=True, help="auto, cpu or cuda.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16", "fp16", "int8"]), default="auto",
               show_default=True,

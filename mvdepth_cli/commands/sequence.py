@@ -9,6 +9,7 @@ import click
 from ..datasets import FORMATS
 from ..predictor import DEFAULT_METHOD, METHODS
 from .after_options import after_options, check_after_options, live_sink, write_mesh
+from .hybrid_options import far_guard_option
 from .pose_options import pose_options
 
 _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "sc-inv", ".4f"),
@@ -45,10 +46,7 @@ _SHOWN = (("l1_rel", "L1-rel", ".4f"), ("l1_inv", "L1-inv", ".4f"), ("sc_inv", "
               help="What the hybrid does with pixels no measurement frame sees: auto fills them from the farther "
                    "surface beside them, with a left-right check for frames with one measurement frame (twice the "
                    "time there); fill: the fill without that check; off: neither.")
-@click.option("--far-guard", type=click.Choice(["auto", "off"]), default="auto", show_default=True,
-              help="Whether the hybrid keeps the network's estimate where its refinement lands more than 10 times "
-                   "farther (matches of reflections behind glossy surfaces): auto keeps it; off: the refinement "
-                   "as it is.")
+@far_guard_option
 @click.option("--min-angle", type=click.FloatRange(0, 180), default=15.0, show_default=True,
               help="View-angle change (degrees) that makes a new measurement frame.")
 @click.option("--min-baseline", type=click.FloatRange(min=0), default=0.3, show_default=True,

@@ -230,7 +230,7 @@ def _handheld(photo: list[_Photometric], rng: np.random.Generator, motion_px: fl
     for p in photo:
         length, angle = float(rng.uniform(0.0, motion_px)), float(rng.uniform(0.0, np.pi))
         quality = int(rng.integers(jpeg[0], jpeg[1] + 1)) if jpeg is not None else None
-        out.append(replace(p, motion_k=motion_kernel(length, angle) if motion_px > 0 else None, jpeg_quality=quality))
+        out.append(replace(p, motion_k=motion_kernel(length, angle), jpeg_quality=quality))
     return out
 
 
